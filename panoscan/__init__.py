@@ -1,0 +1,4 @@
+"""PanoScan."""
+from panoscan._version import __version__
+
+__all__ = ["__version__"]

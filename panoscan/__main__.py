@@ -1,0 +1,7 @@
+"""``python -m panoscan``."""
+
+import sys
+
+from panoscan.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the ``panoscan`` CLI (see :mod:`panoscan.cli`)."""

@@ -1,0 +1,55 @@
+"""List registered plugins: methods, renderers, scene sources, metrics.
+
+Listing imports each plugin module to read its declared attributes (``requires``, ``uses_gt_poses``,
+a one-line description); a plugin whose module fails to import is listed with the error.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from panoscan import registry
+from panoscan.commands._out import emit, table
+
+NAME = "ls"
+HELP = "list methods, renderers, scene sources or metrics"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``panoscan ls``."""
+    p.add_argument("group", choices=registry.GROUPS, help="which registry to list")
+
+
+def _describe(group: str, name: str) -> dict:
+    info: dict = {"name": name, "target": registry.target(group, name)}
+    try:
+        obj = registry.get(group, name)
+    except Exception as exc:  # listing must show broken plugins, not crash on them
+        info["error"] = f"{type(exc).__name__}: {exc}"
+        return info
+    doc = (getattr(obj, "__doc__", None) or "").strip().splitlines()
+    info["summary"] = doc[0] if doc else ""
+    info["requires"] = list(getattr(obj, "requires", ()) or ())
+    if group == "methods":
+        info["uses_gt_poses"] = bool(getattr(obj, "uses_gt_poses", False))
+    if group == "metrics":
+        for key in ("higher_is_better", "range", "kind"):
+            if hasattr(obj, key):
+                val = getattr(obj, key)
+                info[key] = list(val) if isinstance(val, tuple) else val
+    return info
+
+
+def run(args: argparse.Namespace) -> int:
+    """List one registry group."""
+    items = [_describe(args.group, n) for n in registry.names(args.group)]
+    header = ["name", "requires"] + (["gt poses"] if args.group == "methods" else []) + ["summary"]
+    rows = []
+    for it in items:
+        row = [it["name"], ",".join(it.get("requires", [])) or "-"]
+        if args.group == "methods":
+            row.append("yes" if it.get("uses_gt_poses") else "no")
+        row.append(it.get("error") or it.get("summary", ""))
+        rows.append(row)
+    emit(args, items, table(rows, header) if rows else f"no {args.group} registered")
+    return 0

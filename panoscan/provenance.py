@@ -1,0 +1,60 @@
+"""Provenance stamped on every artifact: versions, git hash, machine, date."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import functools
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from panoscan._version import __version__
+
+__all__ = ["git_hash", "versions", "provenance", "utc_now"]
+
+_PKGS = ("numpy", "h5py", "opencv-python-headless", "scikit-image", "colour-science", "numba", "mitsuba",
+         "torch", "dask")
+
+
+@functools.lru_cache(maxsize=1)
+def git_hash() -> str:
+    """The git commit of the source tree this package runs from (``+dirty`` when modified), or ``unknown``."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return out + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+@functools.lru_cache(maxsize=1)
+def versions() -> dict[str, str]:
+    """Versions of panoscan and of the libraries that shape its output (only those installed)."""
+    out = {"panoscan": __version__, "python": platform.python_version()}
+    for name in _PKGS:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def utc_now() -> str:
+    """The current time, ISO 8601 in UTC, to the second."""
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def provenance() -> dict[str, Any]:
+    """The block every manifest, scene file and result carries."""
+    return {
+        "panoscan_version": __version__,
+        "git_hash": git_hash(),
+        "versions": versions(),
+        "machine": {"node": platform.node(), "platform": platform.platform(), "processor": platform.machine()},
+        "created": utc_now(),
+    }

@@ -1,0 +1,131 @@
+"""One small, lazy plugin registry: name -> ``"module:attr"``.
+
+Entries come from the built-in mapping below and from the entry-point groups ``panoscan.methods``,
+``panoscan.renderers``, ``panoscan.scenes`` and ``panoscan.metrics``. Nothing is imported until a plugin
+is asked for, so listing names costs no heavy imports. Adding a built-in plugin is one file plus one line
+here; a third-party package adds one line to its own ``[project.entry-points."panoscan.methods"]``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib import metadata
+from typing import Any
+
+from panoscan.errors import DuplicateNameError, PanoScanError, unknown_name
+
+__all__ = ["GROUPS", "BUILTINS", "entries", "names", "get", "register", "unregister", "target"]
+
+GROUPS: tuple[str, ...] = ("methods", "renderers", "scenes", "metrics")
+
+#: Built-in plugins. Keep each group sorted by name.
+BUILTINS: dict[str, dict[str, str]] = {
+    "methods": {},
+    "renderers": {},
+    "scenes": {},
+    "metrics": {},
+}
+
+_runtime: dict[str, dict[str, str]] = {g: {} for g in GROUPS}
+_cache: dict[str, dict[str, str]] = {}
+_loaded: dict[tuple[str, str], Any] = {}
+
+
+def _check_group(group: str) -> None:
+    if group not in GROUPS:
+        raise unknown_name("registry group", group, GROUPS)
+
+
+def _entry_points(group: str) -> dict[str, str]:
+    found: dict[str, str] = {}
+    for ep in metadata.entry_points(group=f"panoscan.{group}"):
+        if ep.name in found and found[ep.name] != ep.value:
+            raise DuplicateNameError(
+                f"{group} plugin {ep.name!r} is registered twice by entry points: "
+                f"{found[ep.name]!r} and {ep.value!r}"
+            )
+        found[ep.name] = ep.value
+    return found
+
+
+def entries(group: str) -> dict[str, str]:
+    """All names of a group with their ``module:attr`` targets, sorted by name.
+
+    Raises:
+        DuplicateNameError: when an entry point reuses a built-in or another entry point's name.
+    """
+    _check_group(group)
+    if group not in _cache:
+        merged = dict(BUILTINS[group])
+        for name, value in _entry_points(group).items():
+            if name in merged and merged[name] != value:
+                raise DuplicateNameError(
+                    f"{group} plugin {name!r} from an entry point ({value!r}) clashes with the built-in "
+                    f"{merged[name]!r}"
+                )
+            merged[name] = value
+        _cache[group] = merged
+    merged = dict(_cache[group])
+    for name, value in _runtime[group].items():
+        merged[name] = value
+    return dict(sorted(merged.items()))
+
+
+def names(group: str) -> list[str]:
+    """The registered names of a group."""
+    return list(entries(group))
+
+
+def target(group: str, name: str) -> str:
+    """The ``module:attr`` string behind a name (no import)."""
+    known = entries(group)
+    if name not in known:
+        raise unknown_name(group.rstrip("s"), name, list(known))
+    return known[name]
+
+
+def get(group: str, name: str) -> Any:
+    """Import and return the object registered under ``name`` in ``group``.
+
+    Raises:
+        UnknownNameError: the name is not registered (the message lists known names and a suggestion).
+        PanoScanError: the target cannot be imported (the message names it).
+    """
+    ref = target(group, name)
+    key = (group, name)
+    if key not in _loaded or _loaded[key][0] != ref:
+        module_name, _, attr = ref.partition(":")
+        try:
+            obj: Any = importlib.import_module(module_name)
+        except ImportError as exc:
+            if isinstance(exc, PanoScanError):
+                raise
+            raise PanoScanError(f"{group} plugin {name!r}: cannot import {module_name!r}: {exc}") from exc
+        for part in filter(None, attr.split(".")):
+            try:
+                obj = getattr(obj, part)
+            except AttributeError as exc:
+                raise PanoScanError(f"{group} plugin {name!r}: {ref!r} has no attribute {part!r}") from exc
+        _loaded[key] = (ref, obj)
+    return _loaded[key][1]
+
+
+def register(group: str, name: str, ref: str, *, replace: bool = False) -> None:
+    """Add a plugin at run time (tests, notebooks); ``ref`` is ``"module:attr"``.
+
+    Raises:
+        DuplicateNameError: the name exists and ``replace`` is false.
+    """
+    _check_group(group)
+    if ":" not in ref:
+        raise PanoScanError(f"plugin target {ref!r} must look like 'module:attr'")
+    if not replace and name in entries(group):
+        raise DuplicateNameError(f"{group} plugin {name!r} already exists ({entries(group)[name]!r})")
+    _runtime[group][name] = ref
+
+
+def unregister(group: str, name: str) -> None:
+    """Remove a plugin added with :func:`register` (built-ins and entry points stay)."""
+    _check_group(group)
+    _runtime[group].pop(name, None)
+    _loaded.pop((group, name), None)
