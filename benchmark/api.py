@@ -1,0 +1,362 @@
+"""The method API: what a reconstruction method sees (:class:`Scene`) and returns (:class:`Reconstruction`).
+
+A method is a plugin class (registry group ``methods``) deriving from :class:`Method`. It declares its
+capabilities as class attributes, never by name: ``requires`` (extras), ``uses_gt_poses`` (whether it may
+read the ground-truth trajectory; the leaderboard marks such rows) and a frozen dataclass ``Config``.
+The harness builds it once per scene (in a child process), calls :meth:`Method.setup`, then
+:meth:`Method.reconstruct` and validates the result with :meth:`Reconstruction.validated`.
+
+Ground truth is out of a method's reach through this API: :class:`Scene` exposes events, calibration and
+the panorama shape, and the trajectory only to methods that declare ``uses_gt_poses = True``; the ground-truth
+luma and mask are never exposed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib.util
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from panoscan.config import from_dict, to_dict
+from panoscan.errors import MissingDependencyError, PanoScanError
+
+__all__ = ["Method", "Scene", "Reconstruction", "ReconstructionError", "GTPoseAccessError", "EmptyConfig",
+           "timer", "check_requires", "EXTRA_MODULES"]
+
+#: The module whose presence shows that an extra is installed.
+EXTRA_MODULES: dict[str, str] = {"torch": "torch", "mitsuba": "mitsuba", "dask": "distributed"}
+
+#: Allowed excursion outside [0, 1] before a luma value counts as out of range (then it is clipped).
+_RANGE_TOL = 1e-5
+
+
+class ReconstructionError(PanoScanError):
+    """A method returned something that breaks the :class:`Reconstruction` contract."""
+
+
+class GTPoseAccessError(PanoScanError):
+    """A method that does not declare ``uses_gt_poses`` asked for the ground-truth trajectory."""
+
+
+@dataclass(frozen=True)
+class EmptyConfig:
+    """The configuration of a method without parameters."""
+
+
+@contextlib.contextmanager
+def timer(name: str, into: dict[str, float]) -> Iterator[None]:
+    """Add the wall time of the ``with`` block to ``into[name]`` (seconds; repeated names accumulate)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        into[name] = into.get(name, 0.0) + (time.perf_counter() - t0)
+
+
+def check_requires(requires: tuple[str, ...] | list[str], who: str) -> None:
+    """Raise :class:`MissingDependencyError` naming the install command when an extra is missing.
+
+    Only looks the module up (``importlib.util.find_spec``); nothing is imported.
+    """
+    missing = [extra for extra in requires
+               if importlib.util.find_spec(EXTRA_MODULES.get(extra, extra)) is None]
+    if missing:
+        extras = ",".join(missing)
+        raise MissingDependencyError(f"{who} needs the extra(s) {extras}: pip install 'panoscan[{extras}]'")
+
+
+# ----------------------------------------------------------------------------------------------------------
+@dataclass(eq=False)
+class Reconstruction:
+    """What a method returns for one scene.
+
+    Attributes:
+        luma: H x W float32 display-referred luma in [0, 1], the DESIGN.md equirectangular mapping.
+        mask: H x W bool, True where the method claims a valid value (None means all valid).
+        trajectory: the method's estimated ``(t_us int64[N], q float64[N, 4])`` (camera-to-world, w x y z),
+            or None when it does not estimate one.
+        timings: seconds per named stage (merged with the stages timed by :meth:`Method.stage`).
+        extra: JSON-able facts the method wants recorded in the result file.
+    """
+
+    luma: np.ndarray
+    mask: np.ndarray | None = None
+    trajectory: tuple[np.ndarray, np.ndarray] | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def validated(self, shape: tuple[int, int]) -> Reconstruction:
+        """A checked, normalised copy: float32 luma clipped to [0, 1], bool mask, int64/float64 trajectory.
+
+        Args:
+            shape: the scene's panorama shape (H, W).
+
+        Raises:
+            ReconstructionError: wrong type, shape or dtype; a non-finite luma value; a luma value outside
+                [0, 1] (beyond a 1e-5 tolerance); a malformed trajectory or timings.
+        """
+        shape = (int(shape[0]), int(shape[1]))
+        luma = np.asarray(self.luma)
+        if luma.ndim != 2 or luma.shape != shape:
+            raise ReconstructionError(f"luma has shape {luma.shape}, expected the panorama shape {shape}")
+        if not np.issubdtype(luma.dtype, np.floating):
+            raise ReconstructionError(f"luma dtype is {luma.dtype}, expected a float type (float32)")
+        finite = np.isfinite(luma)
+        if not finite.all():
+            raise ReconstructionError(f"luma has {int((~finite).sum())} non-finite values (NaN or inf)")
+        lo, hi = float(luma.min()), float(luma.max())
+        if lo < -_RANGE_TOL or hi > 1 + _RANGE_TOL:
+            raise ReconstructionError(f"luma values span [{lo:.6g}, {hi:.6g}], expected [0, 1]")
+        luma = np.clip(luma, 0.0, 1.0).astype(np.float32)
+
+        if self.mask is None:
+            mask = np.ones(shape, dtype=bool)
+        else:
+            m = np.asarray(self.mask)
+            if m.shape != shape:
+                raise ReconstructionError(f"mask has shape {m.shape}, expected the panorama shape {shape}")
+            if m.dtype != bool:
+                if not np.issubdtype(m.dtype, np.integer) or not np.isin(m, (0, 1)).all():
+                    raise ReconstructionError(f"mask must be bool (or 0/1 integers), got dtype {m.dtype}")
+            mask = m.astype(bool)
+
+        traj = None
+        if self.trajectory is not None:
+            try:
+                t_us, q = self.trajectory
+            except (TypeError, ValueError):
+                raise ReconstructionError("trajectory must be a pair (t_us[N], q[N, 4]) or None") from None
+            t_us, q = np.asarray(t_us), np.asarray(q, dtype=np.float64)
+            if t_us.ndim != 1 or q.shape != (t_us.shape[0], 4) or t_us.shape[0] < 1:
+                raise ReconstructionError(f"trajectory shapes t {t_us.shape}, q {q.shape}: expected (N,), (N, 4)")
+            if not np.issubdtype(t_us.dtype, np.integer):
+                raise ReconstructionError(f"trajectory t_us dtype is {t_us.dtype}, expected int64 microseconds")
+            if np.any(np.diff(t_us) < 0):
+                raise ReconstructionError("trajectory t_us is not sorted")
+            norms = np.linalg.norm(q, axis=1) if q.size else np.ones(0)
+            if not np.all(np.isfinite(q)) or np.any(np.abs(norms - 1) > 1e-3):
+                raise ReconstructionError("trajectory q must be finite unit quaternions (w, x, y, z)")
+            traj = (t_us.astype(np.int64), q / norms[:, None])
+
+        timings: dict[str, float] = {}
+        for key, value in dict(self.timings).items():
+            try:
+                sec = float(value)
+            except (TypeError, ValueError):
+                raise ReconstructionError(f"timing {key!r} is {value!r}, expected seconds") from None
+            if not np.isfinite(sec) or sec < 0:
+                raise ReconstructionError(f"timing {key!r} is {sec}, expected finite seconds >= 0")
+            timings[str(key)] = sec
+        return Reconstruction(luma=luma, mask=mask, trajectory=traj, timings=timings, extra=dict(self.extra))
+
+
+# ----------------------------------------------------------------------------------------------------------
+class Scene:
+    """A method's view of one scene file: events, calibration and panorama shape, never ground-truth images.
+
+    Wraps :class:`panoscan.format.Scene` (opened lazily). Event reads are timed: :attr:`event_io_s` is the
+    total time spent in :meth:`events` and :meth:`iter_events`.
+
+    Args:
+        path: the scene file (``.h5``).
+        pano_shape: the (H, W) the reconstruction must have (the ground truth's shape).
+        allow_gt_poses: whether :attr:`trajectory` and :meth:`rotations_at` may be used.
+        scene_id: defaults to the file's ``scene_id`` attribute, else the file stem.
+        method_name: named in the error a forbidden pose access raises.
+    """
+
+    def __init__(self, path: str | Path, *, pano_shape: tuple[int, int], allow_gt_poses: bool = False,
+                 scene_id: str | None = None, method_name: str = "this method") -> None:
+        self._path = Path(path)
+        self._file: Any = None
+        self._allow = bool(allow_gt_poses)
+        self._method = method_name
+        self._pano_shape = (int(pano_shape[0]), int(pano_shape[1]))
+        self._scene_id = scene_id
+        self.event_io_s = 0.0
+
+    # -- file handling -----------------------------------------------------------------------------------
+    @property
+    def _f(self) -> Any:
+        if self._file is None:
+            from panoscan.format import Scene as SceneFile
+
+            self._file = SceneFile(self._path)
+        return self._file
+
+    def close(self) -> None:
+        """Close the underlying file (reopened on the next access)."""
+        if self._file is not None:
+            close = getattr(self._file, "close", None)
+            if close is not None:
+                close()
+            self._file = None
+
+    def __enter__(self) -> Scene:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Scene({self.scene_id!r}, pano_shape={self._pano_shape}, gt_poses={self._allow})"
+
+    # -- what every method may use -----------------------------------------------------------------------
+    @property
+    def scene_id(self) -> str:
+        """The scene's identifier."""
+        if self._scene_id is None:
+            self._scene_id = str(self.attrs.get("scene_id") or self._path.stem)
+        return self._scene_id
+
+    @property
+    def pano_shape(self) -> tuple[int, int]:
+        """(H, W) of the panorama the method must return."""
+        return self._pano_shape
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """The scene file's root attributes (sensor and scan presets, simulator parameters, ...)."""
+        return dict(self._f.attrs)
+
+    @property
+    def camera(self) -> Any:
+        """The calibrated camera (:class:`panoscan.geometry.Camera`)."""
+        return self._f.camera
+
+    @property
+    def sensor_shape(self) -> tuple[int, int]:
+        """(height, width) of the sensor."""
+        return int(self._f.height), int(self._f.width)
+
+    @property
+    def num_events(self) -> int:
+        """Number of events in the scene."""
+        return int(self._f.num_events)
+
+    @property
+    def t_range_us(self) -> tuple[int, int]:
+        """(first, last) event time in microseconds."""
+        t0, t1 = self._f.t_range_us
+        return int(t0), int(t1)
+
+    @property
+    def duration(self) -> float:
+        """Duration of the event stream in seconds."""
+        t0, t1 = self.t_range_us
+        return (t1 - t0) * 1e-6
+
+    def events(self, t0_us: int | None = None, t1_us: int | None = None) -> np.ndarray:
+        """Events with ``t0_us <= t < t1_us`` (all when both are None), EVENT_DTYPE."""
+        t = time.perf_counter()
+        try:
+            return self._f.events(t0_us, t1_us)
+        finally:
+            self.event_io_s += time.perf_counter() - t
+
+    def iter_events(self, chunk: int = 1_000_000) -> Iterator[np.ndarray]:
+        """The events in chunks of at most ``chunk`` (bounded memory)."""
+        it = iter(self._f.iter_events(chunk))
+        while True:
+            t = time.perf_counter()
+            try:
+                ev = next(it)
+            except StopIteration:
+                return
+            finally:
+                self.event_io_s += time.perf_counter() - t
+            yield ev
+
+    # -- ground-truth poses: only for methods that declare them ------------------------------------------
+    def _check_poses(self) -> None:
+        if not self._allow:
+            raise GTPoseAccessError(
+                f"{self._method} read the ground-truth trajectory of scene {self.scene_id!r} but does not "
+                f"declare uses_gt_poses = True (declare it, and the leaderboard marks the method)")
+
+    @property
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground-truth ``(t_us, q)`` (camera-to-world); only when the method declares ``uses_gt_poses``.
+
+        Raises:
+            GTPoseAccessError: the method does not declare ``uses_gt_poses``.
+        """
+        self._check_poses()
+        return self._f.trajectory
+
+    def rotations_at(self, t_us: np.ndarray) -> np.ndarray:
+        """Ground-truth rotations ``[M, 3, 3]`` at the given times (slerp); only with ``uses_gt_poses``.
+
+        Raises:
+            GTPoseAccessError: the method does not declare ``uses_gt_poses``.
+        """
+        self._check_poses()
+        return self._f.rotations_at(np.asarray(t_us))
+
+
+# ----------------------------------------------------------------------------------------------------------
+class Method:
+    """Base class of reconstruction methods (registry group ``methods``).
+
+    Subclasses set the class attributes and implement :meth:`reconstruct`. Optional hooks: :meth:`setup`
+    (load weights, compile; timed apart from the reconstruction) and :meth:`teardown`.
+
+    Attributes:
+        name: the registry name.
+        requires: extras the method needs (``("torch",)``); checked before it runs.
+        uses_gt_poses: True when the method reads the ground-truth trajectory.
+        Config: a frozen dataclass of the method's parameters.
+        version: bumped when the method's output changes (part of the rerun key).
+    """
+
+    name: ClassVar[str] = ""
+    requires: ClassVar[tuple[str, ...]] = ()
+    uses_gt_poses: ClassVar[bool] = False
+    Config: ClassVar[type] = EmptyConfig
+    version: ClassVar[str] = "1"
+
+    def __init__(self, config: Any = None) -> None:
+        cfg_cls = type(self).Config
+        if not (dataclasses.is_dataclass(cfg_cls) and isinstance(cfg_cls, type)):
+            raise PanoScanError(f"{type(self).__name__}.Config must be a dataclass, got {cfg_cls!r}")
+        if config is None:
+            config = cfg_cls()
+        elif isinstance(config, dict):
+            config = from_dict(cfg_cls, config)
+        elif not isinstance(config, cfg_cls):
+            raise PanoScanError(
+                f"{self.display_name} config must be a {cfg_cls.__name__}, a dict or None, got {type(config).__name__}")
+        self.config = config
+        self.stage_timings: dict[str, float] = {}
+
+    @property
+    def display_name(self) -> str:
+        """The registry name, or the class name when unset."""
+        return self.name or type(self).__name__
+
+    def stage(self, name: str) -> contextlib.AbstractContextManager[None]:
+        """Time a named stage: ``with self.stage("map"): ...`` (seconds end up in the result file)."""
+        return timer(name, self.stage_timings)
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-able identity of the method and its configuration (stored in every result)."""
+        return {"name": self.display_name, "class": f"{type(self).__module__}:{type(self).__qualname__}",
+                "version": str(self.version), "requires": list(self.requires),
+                "uses_gt_poses": bool(self.uses_gt_poses), "config": to_dict(self.config)}
+
+    def setup(self) -> None:
+        """Optional: one-off preparation before :meth:`reconstruct` (not part of the end-to-end time)."""
+
+    def teardown(self) -> None:
+        """Optional: release resources after the scene."""
+
+    def reconstruct(self, scene: Scene) -> Reconstruction:
+        """Reconstruct the panorama of one scene."""
+        raise NotImplementedError(f"{type(self).__name__} does not implement reconstruct()")

@@ -1,0 +1,820 @@
+"""The harness: run one method over a split of a dataset, score every scene, write the result files.
+
+For each scene the method runs in its own child process (:mod:`benchmark._worker`), ``workers`` at a time,
+so that a time-out can kill it and its peak memory is its own (``VmHWM`` of the child's /proc status: the
+peak resident set since it started; ``ru_maxrss`` is carried across ``execve`` on Linux, so it would report
+the parent's size). The parent scores the returned panorama with every applicable metric of the registry, chosen by the
+metric's declared ``kind``, never by its name:
+
+- ``full_reference``: when the scene has a ground-truth panorama; on the luma after the chosen alignment,
+  within the ground-truth mask AND the method's validity mask;
+- ``reference_free``: when the scene is a real capture (root attribute ``real`` true, or source kind
+  ``real``), or on every scene when the metric is named explicitly in ``metrics``; they get the scene's
+  :class:`benchmark.metrics.reference_free.EventContext` (built once per scene);
+- ``trajectory``: when the method returns a trajectory and the scene has ground-truth poses.
+
+Scoring runs in the parent, one scene at a time, while the other scenes' methods keep running; it is
+timed apart (``scoring_s``) and counts neither in the method's time nor in its memory.
+
+A method that raises, returns a malformed reconstruction, crashes or runs past the time-out is recorded
+with its error (type, message, traceback tail) and the run goes on. A metric that raises or returns a
+non-finite value is recorded as missing with its error, never averaged in silently.
+
+Results (DESIGN.md "Results")::
+
+    OUT/<dataset>/<label>/<scene_id>.json          one per scene (see RESULT_SCHEMA_VERSION)
+    OUT/<dataset>/<label>/summary.json             one per run: metric specs, aggregates, failures
+    OUT/<dataset>/<label>/reconstructions/<id>.png 8-bit luma (+ <id>.mask.png when the mask is partial)
+    OUT/<dataset>/_scenes/<id>/{gt,events}.png     ground truth and event image, once per scene
+    OUT/.cache/<dataset>/<id>-HxW.npz               reference-free event contexts (a cache: deletable)
+
+A rerun skips the scenes whose result file is ``ok`` with the same run key: a hash of the method name,
+version, configuration, alignment and metric set. Failed scenes are run again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmark._worker import peak_rss_mb
+from benchmark.api import Reconstruction, check_requires
+from panoscan import registry
+from panoscan.config import apply_overrides, to_dict
+from panoscan.errors import PanoScanError, unknown_name
+from panoscan.provenance import provenance
+
+__all__ = ["run_benchmark", "RunResult", "Dataset", "open_dataset", "run_key", "metric_specs",
+           "RESULT_SCHEMA_VERSION", "SUMMARY_SCHEMA_VERSION", "ALIGNMENTS", "DEFAULT_PANO_SHAPE",
+           "score_reconstruction"]
+
+RESULT_SCHEMA_VERSION = 1
+SUMMARY_SCHEMA_VERSION = 1
+ALIGNMENTS: tuple[str, ...] = ("none", "affine", "histogram")
+#: Panorama shape for scenes without a ground-truth panorama and without a ``pano_shape`` attribute.
+DEFAULT_PANO_SHAPE = (512, 1024)
+SPLITS: tuple[str, ...] = ("train", "val", "test")
+#: Seconds a child may take to start (interpreter and imports) before it counts as failed to start.
+START_LIMIT_S = 300.0
+_SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+@-]*$")
+
+
+# ----------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Dataset:
+    """A dataset folder (DESIGN.md): ``manifest.json``, ``splits/<split>.txt``, ``scenes/<id>.h5``."""
+
+    root: Path
+    name: str
+    manifest: dict[str, Any]
+
+    def split(self, split: str) -> list[str]:
+        """The scene ids of a split, in file order.
+
+        Raises:
+            PanoScanError: the split file is missing.
+        """
+        path = self.root / "splits" / f"{split}.txt"
+        if not path.is_file():
+            have = sorted(p.stem for p in (self.root / "splits").glob("*.txt"))
+            raise PanoScanError(f"{self.root}: no split {split!r} ({path} missing; splits here: "
+                                f"{', '.join(have) or 'none'})")
+        ids = [ln.strip() for ln in path.read_text().splitlines()]
+        return [i for i in ids if i and not i.startswith("#")]
+
+    def scene_path(self, scene_id: str) -> Path:
+        """Where a scene's file lives."""
+        return self.root / "scenes" / f"{scene_id}.h5"
+
+
+def open_dataset(data_dir: str | Path) -> Dataset:
+    """Open a dataset folder (its name: the manifest's ``name``, else the folder's name).
+
+    Raises:
+        PanoScanError: the folder, its ``scenes/`` or ``splits/`` is missing, or the manifest is not JSON.
+    """
+    root = Path(data_dir)
+    if not root.is_dir():
+        raise PanoScanError(f"dataset folder {root} does not exist")
+    for sub in ("scenes", "splits"):
+        if not (root / sub).is_dir():
+            raise PanoScanError(f"{root}: not a PanoScan dataset (no {sub}/ folder; expected manifest.json, "
+                                f"splits/{{train,val,test}}.txt, scenes/<id>.h5)")
+    manifest: dict[str, Any] = {}
+    mpath = root / "manifest.json"
+    if mpath.is_file():
+        try:
+            manifest = json.loads(mpath.read_text())
+        except json.JSONDecodeError as exc:
+            raise PanoScanError(f"{mpath}: not valid JSON ({exc})") from None
+    name = str(manifest.get("name") or root.resolve().name)
+    name = re.sub(r"[^A-Za-z0-9._+@-]", "_", name)
+    return Dataset(root=root, name=name, manifest=manifest)
+
+
+# ----------------------------------------------------------------------------------------------------------
+def _jsonable_range(rng: Sequence[float]) -> list[float | None]:
+    return [None if (v is None or not math.isfinite(float(v))) else float(v) for v in rng]
+
+
+def metric_specs(names: Sequence[str] | None = None) -> tuple[dict[str, Any], dict[str, dict[str, Any]], dict]:
+    """Resolve the metric set from the registry.
+
+    Args:
+        names: metric names; None = every registered metric (those that cannot be imported, or whose
+            extras are missing, are left out and reported).
+
+    Returns:
+        (metrics name -> Metric, specs name -> {kind, higher_is_better, range, unit, requires},
+        unavailable name -> reason).
+
+    Raises:
+        UnknownNameError: a named metric is not registered.
+        PanoScanError: a named metric cannot be loaded.
+    """
+    known = registry.names("metrics")
+    explicit = names is not None
+    wanted = list(dict.fromkeys(names)) if explicit else known
+    metrics: dict[str, Any] = {}
+    specs: dict[str, dict[str, Any]] = {}
+    unavailable: dict[str, str] = {}
+    for name in wanted:
+        if name not in known:
+            raise unknown_name("metric", name, known)
+        try:
+            m = registry.get("metrics", name)
+            for attr in ("kind", "higher_is_better", "range", "fn"):
+                if not hasattr(m, attr):
+                    raise PanoScanError(f"metric {name!r} is not a benchmark.metrics.base.Metric (no {attr})")
+            check_requires(tuple(getattr(m, "requires", ()) or ()), f"metric {name!r}")
+        except PanoScanError as exc:
+            if explicit:
+                raise
+            unavailable[name] = str(exc)
+            continue
+        metrics[name] = m
+        specs[name] = {"kind": str(m.kind), "higher_is_better": bool(m.higher_is_better),
+                       "range": _jsonable_range(m.range), "unit": str(getattr(m, "unit", "") or ""),
+                       "requires": list(getattr(m, "requires", ()) or ())}
+    return metrics, specs, unavailable
+
+
+def run_key(method: dict[str, Any], alignment: str, metric_names: Sequence[str]) -> str:
+    """The rerun key: a hash of method name, version, configuration, alignment and metric set."""
+    blob = json.dumps({"method": method["name"], "version": method["version"], "config": method["config"],
+                       "alignment": alignment, "metrics": sorted(metric_names)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------------------------------------
+def _is_real(attrs: dict[str, Any]) -> bool:
+    if bool(attrs.get("real", False)):
+        return True
+    src = attrs.get("source")
+    return isinstance(src, dict) and str(src.get("kind", "")).lower() == "real"
+
+
+def _maybe(fn: Callable[[], Any]) -> Any:
+    try:
+        return fn()
+    except (PanoScanError, KeyError, OSError, ValueError, AttributeError, TypeError):
+        return None
+
+
+@dataclass
+class _SceneInfo:
+    scene_id: str
+    path: Path
+    pano_shape: tuple[int, int]
+    real: bool
+    has_gt: bool
+    has_gt_poses: bool
+    num_events: int | None
+    duration_s: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["path"] = str(self.path)
+        d["pano_shape"] = list(self.pano_shape)
+        return d
+
+
+def _scene_info(scene_id: str, path: Path) -> _SceneInfo:
+    from panoscan.format import Scene as SceneFile
+
+    with SceneFile(path) as f:
+        attrs = dict(f.attrs)
+        gt_shape = getattr(f, "pano_shape", None)  # the ground truth's shape without reading it
+        if gt_shape is None and getattr(f, "has_gt", True):
+            gt = _maybe(lambda: f.gt_luma)
+            gt_shape = None if gt is None else np.shape(gt)[:2]
+        if gt_shape is not None:
+            shape = tuple(int(s) for s in gt_shape)
+        elif attrs.get("pano_shape") is not None:
+            shape = tuple(int(s) for s in attrs["pano_shape"])[:2]
+        else:
+            shape = DEFAULT_PANO_SHAPE
+        traj = _maybe(lambda: f.trajectory)
+        t_range = _maybe(lambda: f.t_range_us)
+        return _SceneInfo(scene_id=scene_id, path=path, pano_shape=shape, real=_is_real(attrs),
+                          has_gt=gt_shape is not None, has_gt_poses=traj is not None and len(traj[0]) > 0,
+                          num_events=_maybe(lambda: int(f.num_events)),
+                          duration_s=None if t_range is None else (int(t_range[1]) - int(t_range[0])) * 1e-6)
+
+
+class _ContextCache:
+    """The reference-free metrics' per-scene event context, built once per scene."""
+
+    def __init__(self, cache_dir: Path | None = None) -> None:
+        self._key: tuple | None = None
+        self._value: Any = None
+        self._error: Exception | None = None
+        self.cache_dir = cache_dir
+
+    def get(self, path: Path, shape: tuple[int, int]) -> Any:
+        key = (str(path), shape)
+        if key != self._key:
+            self._key, self._value, self._error = key, None, None
+            try:
+                from benchmark.metrics.reference_free import EventContext
+
+                kw = {} if self.cache_dir is None else {
+                    "cache": self.cache_dir / f"{path.stem}-{shape[0]}x{shape[1]}.npz"}
+                self._value = EventContext.from_scene(path, shape[0], shape[1], **kw)
+            except Exception as exc:  # recorded per metric by the caller
+                self._error = exc
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
+def _call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> tuple[Any, list[str]]:
+    """Call a metric, returning its value and the messages of the warnings it raised."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        value = fn(*args, **kwargs)
+    return value, [str(w.message) for w in caught]
+
+
+def score_reconstruction(recon: Reconstruction, scene_file: Any, info: _SceneInfo, metrics: dict[str, Any],
+                         alignment: str, explicit: bool, contexts: _ContextCache | None = None,
+                         info_out: dict[str, Any] | None = None
+                         ) -> tuple[dict[str, float | None], dict[str, str]]:
+    """Score one validated reconstruction with every applicable metric.
+
+    Args:
+        recon: the validated reconstruction.
+        scene_file: the open :class:`panoscan.format.Scene`.
+        info: what the harness knows of the scene (shape, real, ground truth present).
+        metrics: name -> Metric.
+        alignment: the alignment mode before full-reference metrics.
+        explicit: the metrics were named by the user (reference-free ones then run on every scene).
+        contexts: the per-scene cache of reference-free contexts.
+        info_out: receives ``alignment`` (the fitted alignment's record) when given.
+
+    Returns:
+        (name -> value or None when it failed, name -> "Type: message" of the failures). Metrics that do
+        not apply to the scene (no ground truth, no trajectory, synthetic scene for a reference-free
+        metric) are absent from both.
+    """
+    info_out = info_out if info_out is not None else {}
+    contexts = contexts or _ContextCache()
+    values: dict[str, float | None] = {}
+    errors: dict[str, str] = {}
+    gt: tuple[np.ndarray, np.ndarray] | None = None
+    aligned: np.ndarray | None = None
+    ref_traj: Any = None
+
+    for name, metric in metrics.items():
+        kind = str(metric.kind)
+        try:
+            if kind == "full_reference":
+                if not info.has_gt:
+                    continue
+                if gt is None:
+                    gt = (np.asarray(scene_file.gt_luma, dtype=np.float32),
+                          np.asarray(scene_file.gt_mask).astype(bool))
+                mask = gt[1] & recon.mask
+                if not mask.any():
+                    raise PanoScanError("the ground-truth mask and the method's mask do not overlap")
+                if aligned is None:
+                    aligned = recon.luma
+                    if alignment != "none":
+                        from benchmark.metrics.full_reference import align
+
+                        out = align(recon.luma, gt[0], mask, alignment)
+                        out, align_info = out if isinstance(out, tuple) else (out, {"mode": alignment})
+                        aligned = np.clip(np.asarray(out, dtype=np.float32), 0.0, 1.0)
+                        info_out["alignment"] = align_info
+                value = _call(metric.fn, aligned, gt[0], mask=mask)
+            elif kind == "reference_free":
+                if not (info.real or explicit):
+                    continue
+                ctx = contexts.get(info.path, info.pano_shape)
+                value = _call(metric.fn, recon.luma, ctx, mask=recon.mask)
+            elif kind == "trajectory":
+                if recon.trajectory is None or not info.has_gt_poses:
+                    continue
+                if ref_traj is None:
+                    ref_traj = scene_file.trajectory
+                value = _call(metric.fn, recon.trajectory[0], recon.trajectory[1], ref_traj[0], ref_traj[1])
+            else:
+                raise PanoScanError(f"metric {name!r} has unknown kind {kind!r} (known: full_reference, "
+                                    "reference_free, trajectory)")
+            value, caught = value
+            value = float(value)
+            if not math.isfinite(value):
+                why = f" ({'; '.join(caught)})" if caught else ""
+                raise PanoScanError(f"metric {name!r} returned a non-finite value ({value}){why}")
+            values[name] = value
+        except Exception as exc:  # a failing metric is recorded, never silently dropped
+            values[name] = None
+            errors[name] = f"{type(exc).__name__}: {exc}"
+    return values, errors
+
+
+# ----------------------------------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    """What :func:`run_benchmark` returns: the summary (as written) and where the files are."""
+
+    summary: dict[str, Any]
+    summary_path: Path
+    method_dir: Path
+    records: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def failures(self) -> list[dict[str, Any]]:
+        """The failed scenes (status ``error`` or ``timeout``) with their errors."""
+        return list(self.summary["failures"])
+
+    @property
+    def ok(self) -> bool:
+        """True when every scene was reconstructed."""
+        return not self.summary["failures"]
+
+
+@dataclass
+class _Job:
+    info: _SceneInfo
+    work: Path
+    proc: subprocess.Popen | None = None
+    log: Any = None
+    launched: float = 0.0
+    started: float | None = None  # time.time() when the child began building the method
+    status: str | None = None
+    rusage: Any = None
+    returncode: int | None = None
+    peak_mb: float | None = None  # the child's VmHWM, sampled while it runs
+
+    @property
+    def files(self) -> dict[str, Path]:
+        sid = self.info.scene_id
+        return {k: self.work / f"{sid}.{k}" for k in ("job.json", "result.json", "recon.npz", "started", "log")}
+
+
+def _child_env(threads: int | None) -> dict[str, str]:
+    env = dict(os.environ)
+    paths = [p for p in sys.path if p and Path(p).is_dir()]
+    if env.get("PYTHONPATH"):
+        paths.append(env["PYTHONPATH"])
+    env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
+    if threads is not None:
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS"):
+            env[var] = str(int(threads))
+    return env
+
+
+def _launch(job: _Job, method: dict[str, Any], ref: str, env: dict[str, str]) -> None:
+    f = job.files
+    spec = {"method": method["name"], "method_ref": ref, "config": method["config"],
+            "scene_path": str(job.info.path.resolve()), "scene_id": job.info.scene_id,
+            "pano_shape": list(job.info.pano_shape), "out_npz": str(f["recon.npz"]),
+            "out_json": str(f["result.json"]), "started": str(f["started"])}
+    f["job.json"].write_text(json.dumps(spec))
+    job.log = open(f["log"], "wb")  # closed in _reap
+    job.launched = time.time()
+    job.proc = subprocess.Popen([sys.executable, "-m", "benchmark._worker", str(f["job.json"])],
+                                stdin=subprocess.DEVNULL, stdout=job.log, stderr=subprocess.STDOUT,
+                                env=env, start_new_session=True)
+
+
+def _kill(job: _Job) -> None:
+    if job.proc is None:
+        return
+    try:
+        os.killpg(job.proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+    try:
+        _, status, ru = os.wait4(job.proc.pid, 0)
+        job.rusage, job.returncode = ru, os.waitstatus_to_exitcode(status)
+    except ChildProcessError:
+        pass
+    job.proc.returncode = job.returncode if job.returncode is not None else -9
+
+
+def _poll(job: _Job, timeout_s: float | None) -> bool:
+    """True when the job's child has ended (exited, or killed here for its time-out)."""
+    if job.proc is None:
+        return True
+    pid, status, ru = os.wait4(job.proc.pid, os.WNOHANG)
+    if pid:
+        job.rusage, job.returncode = ru, os.waitstatus_to_exitcode(status)
+        job.proc.returncode = job.returncode
+        return True
+    hwm = peak_rss_mb(job.proc.pid)
+    if hwm is not None:
+        job.peak_mb = max(job.peak_mb or 0.0, hwm)
+    now = time.time()
+    if job.started is None and job.files["started"].exists():
+        try:
+            job.started = float(job.files["started"].read_text() or now)
+        except ValueError:
+            job.started = now
+    if job.started is not None and timeout_s is not None and now - job.started > timeout_s:
+        _kill(job)
+        job.status = "timeout"
+        return True
+    if job.started is None and now - job.launched > START_LIMIT_S + (timeout_s or 0):
+        _kill(job)
+        job.status = "no-start"
+        return True
+    return False
+
+
+def _tail(path: Path, lines: int = 20) -> str:
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return ""
+    return "\n".join(text.rstrip().splitlines()[-lines:])
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(data, indent=2, default=str, allow_nan=False))
+    os.replace(tmp, path)
+
+
+def _stats(values: list[float]) -> dict[str, Any]:
+    if not values:
+        return {"mean": None, "std": None, "min": None, "max": None, "n": 0}
+    a = np.asarray(values, dtype=np.float64)
+    return {"mean": float(a.mean()), "std": float(a.std()), "min": float(a.min()), "max": float(a.max()),
+            "n": int(a.size)}
+
+
+def _build_method(method_name: str, method_args: Any) -> tuple[type, Any, dict[str, Any], str]:
+    cls = registry.get("methods", method_name)
+    from benchmark.api import Method
+
+    if not (isinstance(cls, type) and issubclass(cls, Method)):
+        raise PanoScanError(f"method {method_name!r} ({registry.target('methods', method_name)}) is not a "
+                            "benchmark.Method subclass")
+    cfg_cls = cls.Config
+    if method_args is None:
+        cfg = cfg_cls()
+    elif isinstance(method_args, cfg_cls):
+        cfg = method_args
+    elif isinstance(method_args, dict):
+        cfg = apply_overrides(cfg_cls(), dict(method_args))
+    elif isinstance(method_args, (list, tuple)):
+        cfg = apply_overrides(cfg_cls(), list(method_args))
+    else:
+        raise PanoScanError(f"method_args must be a dict, key=value strings or a {cfg_cls.__name__}, "
+                            f"got {type(method_args).__name__}")
+    instance = cls(cfg)  # validates the configuration here, before any scene runs
+    desc = instance.describe()
+    desc["name"] = method_name
+    desc["config"] = to_dict(cfg)
+    return cls, cfg, desc, registry.target("methods", method_name)
+
+
+def _save_scene_images(scene_dir: Path, scene_file: Any, info: _SceneInfo) -> str | None:
+    """GT and event image of a scene for the leaderboard's grid (once per dataset); returns a note on failure."""
+    from benchmark.images import accumulate_events, normalise_event_map, write_png
+
+    notes = []
+    if info.has_gt and not (scene_dir / "gt.png").exists():
+        try:
+            write_png(scene_dir / "gt.png", np.asarray(scene_file.gt_luma, dtype=np.float32))
+        except Exception as exc:  # images are a convenience: never fail a scene for them
+            notes.append(f"gt.png: {type(exc).__name__}: {exc}")
+    if info.has_gt_poses and not (scene_dir / "events.png").exists():
+        try:
+            emap = accumulate_events(scene_file, info.pano_shape)
+            write_png(scene_dir / "events.png", normalise_event_map(emap, 99.0))
+        except Exception as exc:
+            notes.append(f"events.png: {type(exc).__name__}: {exc}")
+    return "; ".join(notes) or None
+
+
+def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", scene_ids: Sequence[str] | None = None,
+                  method_args: Any = None, workers: int = 1, timeout_s: float | None = None,
+                  out_dir: str | Path | None = None, metrics: Sequence[str] | None = None,
+                  alignment: str = "none", *, label: str | None = None, threads: int | None = None,
+                  scene_images: bool = True, progress: bool | Callable[[dict[str, Any]], None] = False
+                  ) -> RunResult:
+    """Run a registered method over a split, score it and write the result files.
+
+    Args:
+        method_name: a name in the ``methods`` registry.
+        data_dir: the dataset folder.
+        split: which ``splits/<split>.txt``.
+        scene_ids: a subset of the split (in this order); None = the whole split.
+        method_args: configuration overrides: a dict, ``key=value`` strings, or a Config instance.
+        workers: how many scenes run at a time (one child process each).
+        timeout_s: wall-clock limit per scene for the method (its setup and reconstruction, not the
+            interpreter start); None = no limit.
+        out_dir: the results root (default ``results``).
+        metrics: metric names; None = every registered metric that can be loaded.
+        alignment: ``none`` (the paper's protocol), ``affine`` or ``histogram`` before full-reference metrics.
+        label: the results folder and leaderboard row name (default the method name), to keep runs with
+            different configurations apart.
+        threads: when set, OMP/MKL/OpenBLAS/Numba thread counts of each child.
+        scene_images: store the ground truth and event image of each scene for the leaderboard's grid.
+        progress: True for a tqdm bar on stderr, or a callable called with each scene's record.
+
+    Returns:
+        The :class:`RunResult` (summary as written to ``summary.json``).
+
+    Raises:
+        PanoScanError: bad arguments, a dataset that is not one, an unknown method, metric, split or
+            scene, a missing extra. Failures of the method on a scene are recorded, not raised.
+    """
+    t_run = time.perf_counter()
+    if alignment not in ALIGNMENTS:
+        raise unknown_name("alignment", alignment, ALIGNMENTS)
+    if int(workers) < 1:
+        raise PanoScanError(f"workers must be >= 1, got {workers}")
+    workers = int(workers)
+    if timeout_s is not None and not float(timeout_s) > 0:
+        raise PanoScanError(f"timeout must be > 0 seconds, got {timeout_s}")
+    label = label or method_name
+    if not _SAFE.match(label) or label.startswith("_"):
+        raise PanoScanError(f"label {label!r} must be a plain file name (letters, digits, . _ + @ -)")
+
+    ds = open_dataset(data_dir)
+    split_ids = ds.split(split)
+    if scene_ids is None:
+        ids = split_ids
+    else:
+        ids = list(dict.fromkeys(scene_ids))
+        for sid in ids:
+            if sid not in split_ids:
+                raise unknown_name(f"scene of split {split!r}", sid, split_ids)
+    cls, _cfg, method, ref = _build_method(method_name, method_args)
+    check_requires(tuple(cls.requires or ()), f"method {method_name!r}")
+    metric_objs, specs, unavailable = metric_specs(metrics)
+    if alignment != "none":
+        try:
+            from benchmark.metrics.full_reference import align  # noqa: F401
+        except ImportError as exc:
+            raise PanoScanError(f"alignment {alignment!r} needs benchmark.metrics.full_reference.align: {exc}") \
+                from None
+    key = run_key(method, alignment, list(specs))
+
+    out_root = Path(out_dir) if out_dir is not None else Path("results")
+    mdir = out_root / ds.name / label
+    (mdir / "reconstructions").mkdir(parents=True, exist_ok=True)
+    prov = provenance()
+
+    records: dict[str, dict[str, Any]] = {}
+    todo: list[str] = []
+    for sid in ids:
+        rec = _load_json(mdir / f"{sid}.json")
+        if rec and rec.get("status") == "ok" and rec.get("run_key") == key:
+            rec["skipped"] = True
+            records[sid] = rec
+        else:
+            todo.append(sid)
+
+    bar = None
+    if progress is True:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(ids), initial=len(ids) - len(todo), desc=f"bench {label}", unit="scene",
+                   file=sys.stderr, dynamic_ncols=True)
+    notify = progress if callable(progress) else None
+
+    base = {"schema_version": RESULT_SCHEMA_VERSION, "kind": "panoscan.result", "dataset": ds.name,
+            "data_dir": str(ds.root.resolve()), "split": split, "method": method, "label": label,
+            "run_key": key, "alignment": alignment, "metric_specs": specs}
+    env = _child_env(threads)
+    contexts = _ContextCache(out_root / ".cache" / ds.name)
+
+    def finish(sid: str, rec: dict[str, Any]) -> None:
+        rec = {**base, "scene_id": sid, **rec, "provenance": {**prov, "created": _now()}}
+        _write_json(mdir / f"{sid}.json", rec)
+        records[sid] = rec
+        if bar is not None:
+            bar.update(1)
+            if rec["status"] != "ok":
+                bar.write(f"{sid}: {rec['status']}: {rec['error']['type']}: {rec['error']['message']}")
+        if notify is not None:
+            notify(rec)
+
+    with tempfile.TemporaryDirectory(prefix="panoscan-bench-") as tmp:
+        work = Path(tmp)
+        pending: list[_Job] = []
+        for sid in todo:
+            path = ds.scene_path(sid)
+            if not path.is_file():
+                finish(sid, _failure("error", "MissingSceneFile", f"scene file {path} does not exist"))
+                continue
+            try:
+                info = _scene_info(sid, path)
+            except Exception as exc:
+                finish(sid, _failure("error", type(exc).__name__, f"{path}: cannot read the scene: {exc}"))
+                continue
+            pending.append(_Job(info=info, work=work))
+        running: list[_Job] = []
+        try:
+            while pending or running:
+                while pending and len(running) < workers:
+                    job = pending.pop(0)
+                    _launch(job, method, ref, env)
+                    running.append(job)
+                done = [j for j in running if _poll(j, timeout_s)]
+                if not done:
+                    time.sleep(0.02)
+                    continue
+                for job in done:
+                    running.remove(job)
+                    finish(job.info.scene_id, _reap(job, timeout_s, metric_objs, alignment, metrics is not None,
+                                                    contexts, mdir, out_root / ds.name / "_scenes", scene_images))
+        finally:
+            for job in running:
+                _kill(job)
+                if job.log:
+                    job.log.close()
+            if bar is not None:
+                bar.close()
+
+    summary = _summary(base, ids, records, specs, unavailable, prov, workers, timeout_s, threads,
+                       time.perf_counter() - t_run, ref, metric_objs)
+    _write_json(mdir / "summary.json", summary)
+    return RunResult(summary=summary, summary_path=mdir / "summary.json", method_dir=mdir,
+                     records={sid: records[sid] for sid in ids if sid in records})
+
+
+def _now() -> str:
+    from panoscan.provenance import utc_now
+
+    return utc_now()
+
+
+def _load_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _failure(status: str, kind: str, message: str, traceback: str = "", **extra: Any) -> dict[str, Any]:
+    return {"status": status, "error": {"type": kind, "message": message, "traceback": traceback},
+            "metrics": {}, "metric_errors": {}, **extra}
+
+
+def _reap(job: _Job, timeout_s: float | None, metrics: dict[str, Any], alignment: str, explicit: bool,
+          contexts: _ContextCache, mdir: Path, scenes_dir: Path, scene_images: bool) -> dict[str, Any]:
+    """Turn an ended child into the scene's result record (scoring it when it succeeded)."""
+    from panoscan.format import Scene as SceneFile
+
+    if job.log:
+        job.log.close()
+    f = job.files
+    peak_mb = job.peak_mb  # the child's own report (below) is preferred when it finished
+    if peak_mb is None and job.rusage is not None:
+        peak_mb = job.rusage.ru_maxrss / 1024.0  # no /proc: includes the parent's size before exec
+    wall = time.time() - job.launched
+    common = {"scene": job.info.to_dict(), "peak_memory_mb": peak_mb,
+              "timings": {"wall_s": wall}, "returncode": job.returncode}
+    if job.status == "timeout":
+        return _failure("timeout", "Timeout", f"the method ran past the time-out of {timeout_s:g} s and was "
+                        "killed", _tail(f["log"]), **common)
+    if job.status == "no-start":
+        return _failure("error", "WorkerStartError", f"the worker did not start within {START_LIMIT_S:g} s",
+                        _tail(f["log"]), **common)
+    res = _load_json(f["result.json"])
+    if res is None:
+        code = job.returncode
+        why = f"killed by signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+        return _failure("error", "WorkerCrashed", f"the worker process ended without a result ({why}; "
+                        "out of memory or a crash in native code?)", _tail(f["log"]), **common)
+    if res.get("rss_end_mb") is not None:
+        common["peak_memory_mb"] = max(float(res["rss_end_mb"]), peak_mb or 0.0)
+    common["timings"].update({k: res[k] for k in ("setup_s", "end_to_end_s", "event_io_s") if k in res})
+    common["timings"]["stages"] = res.get("stages", {})
+    common["memory"] = {k: res[k] for k in ("rss_start_mb", "rss_method_mb", "rss_end_mb") if k in res}
+    if res.get("status") != "ok":
+        err = res.get("error") or {"type": "UnknownError", "message": "no error recorded", "traceback": ""}
+        return _failure("error", err["type"], err["message"], err.get("traceback", ""), **common)
+
+    with np.load(f["recon.npz"]) as z:
+        traj = (z["traj_t_us"], z["traj_q"]) if "traj_t_us" in z else None
+        recon = Reconstruction(luma=z["luma"], mask=z["mask"], trajectory=traj)
+    t0 = time.perf_counter()
+    note = None
+    with SceneFile(job.info.path) as sf:
+        extra_info: dict[str, Any] = {}
+        values, errors = score_reconstruction(recon, sf, job.info, metrics, alignment, explicit, contexts,
+                                              extra_info)
+        if scene_images:
+            note = _save_scene_images(scenes_dir / job.info.scene_id, sf, job.info)
+    common["timings"]["scoring_s"] = time.perf_counter() - t0
+
+    from benchmark.images import write_png
+
+    sid = job.info.scene_id
+    images = {"luma": f"reconstructions/{sid}.png"}
+    write_png(mdir / images["luma"], recon.luma)
+    mask_path = mdir / "reconstructions" / f"{sid}.mask.png"
+    if not recon.mask.all():
+        write_png(mask_path, recon.mask.astype(np.uint8) * 255)
+        images["mask"] = f"reconstructions/{sid}.mask.png"
+    elif mask_path.exists():
+        mask_path.unlink()
+    out = {"status": "ok", "error": None, "metrics": values, "metric_errors": errors, **common,
+           "reconstruction": {**images, "mask_fraction": float(recon.mask.mean()),
+                              "has_trajectory": recon.trajectory is not None},
+           "alignment_fit": extra_info.get("alignment", {"mode": alignment}), "extra": res.get("extra", {})}
+    if note:
+        out["notes"] = note
+    return out
+
+
+def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, Any]], specs: dict[str, Any],
+             unavailable: dict[str, str], prov: dict[str, Any], workers: int, timeout_s: float | None,
+             threads: int | None, wall: float, ref: str, metric_objs: dict[str, Any]) -> dict[str, Any]:
+    per_scene: dict[str, Any] = {}
+    failures = []
+    counts = {"total": len(ids), "ok": 0, "error": 0, "timeout": 0, "skipped": 0}
+    vals: dict[str, list[float]] = {m: [] for m in specs}
+    missing: dict[str, int] = {m: 0 for m in specs}
+    stage_vals: dict[str, list[float]] = {}
+    timing_vals: dict[str, list[float]] = {"setup_s": [], "end_to_end_s": [], "event_io_s": []}
+    mem: list[float] = []
+    for sid in ids:
+        rec = records.get(sid)
+        if rec is None:  # cannot happen unless interrupted; keep the count honest
+            rec = _failure("error", "NotRun", "the scene was not run")
+        status = rec.get("status", "error")
+        counts[status] = counts.get(status, 0) + 1
+        counts["skipped"] += int(bool(rec.get("skipped")))
+        tim = rec.get("timings", {}) or {}
+        per_scene[sid] = {"status": status, "metrics": rec.get("metrics", {}),
+                          "metric_errors": rec.get("metric_errors", {}),
+                          "timings": tim, "peak_memory_mb": rec.get("peak_memory_mb"),
+                          "reconstruction": rec.get("reconstruction"), "skipped": bool(rec.get("skipped"))}
+        if status != "ok":
+            err = rec.get("error") or {}
+            failures.append({"scene_id": sid, "status": status, "type": err.get("type"),
+                             "message": err.get("message")})
+            continue
+        for m in specs:
+            v = (rec.get("metrics") or {}).get(m)
+            if v is None:
+                if m in (rec.get("metrics") or {}):
+                    missing[m] += 1
+            else:
+                vals[m].append(float(v))
+        for k in timing_vals:
+            if tim.get(k) is not None:
+                timing_vals[k].append(float(tim[k]))
+        for k, v in (tim.get("stages") or {}).items():
+            stage_vals.setdefault(k, []).append(float(v))
+        if rec.get("peak_memory_mb") is not None:
+            mem.append(float(rec["peak_memory_mb"]))
+    aggregate = {m: {**_stats(vals[m]), "n_failed": missing[m]} for m in specs}
+    timing = {k: _stats(v) for k, v in timing_vals.items()}
+    timing["stages"] = {k: _stats(v) for k, v in sorted(stage_vals.items())}
+    timing["peak_memory_mb"] = _stats(mem)
+    return {**{k: v for k, v in base.items() if k != "kind"}, "kind": "panoscan.summary",
+            "schema_version": SUMMARY_SCHEMA_VERSION, "scenes": ids, "counts": counts,
+            "aggregate": aggregate, "timing": timing, "failures": failures, "per_scene": per_scene,
+            "metrics_unavailable": unavailable,
+            "run": {"workers": workers, "timeout_s": timeout_s, "threads": threads, "wall_s": wall},
+            "plugins": {"method": {"name": base["method"]["name"], "target": ref,
+                                   "version": base["method"]["version"]},
+                        "metrics": {m: registry.target("metrics", m) for m in metric_objs}},
+            "provenance": prov}

@@ -1,0 +1,305 @@
+"""The leaderboard as one self-contained HTML page: sortable tables and a qualitative grid.
+
+Everything is inline (CSS, a few lines of vanilla JS, images as base64 ``data:`` URIs), so the file can be
+mailed or published as is. Tables sort by clicking a header; ``#sort=TABLE_ID:COLUMN:asc|desc`` in the URL
+sorts on load (several, comma-separated). The grid shows, for each chosen scene, the ground truth, the
+event image and every method's reconstruction, each with a crop box drawn on it and the crop enlarged
+beneath. The crop is the window of the ground truth (else the event image) with the largest variance
+inside the scanned region.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import re
+from pathlib import Path
+
+import numpy as np
+
+from leaderboard.results import Run
+from leaderboard.tables import Cell, Table, _header_text, _num, build_tables
+from panoscan.errors import PanoScanError
+
+__all__ = ["render_html", "choose_crop", "DEFAULT_GRID_SCENES"]
+
+DEFAULT_GRID_SCENES = 3
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2em;color:#222;max-width:1400px}
+h1{font-size:1.5em}h2{font-size:1.25em;margin-top:2em}h3{font-size:1.05em;margin-top:1.5em}
+table.lb{border-collapse:collapse;margin:.5em 0;font-size:.92em}
+table.lb th,table.lb td{padding:.3em .7em;border-bottom:1px solid #ddd;text-align:right;white-space:nowrap}
+table.lb th:first-child,table.lb td:first-child{text-align:left}
+table.lb thead th{border-bottom:2px solid #444;cursor:pointer;user-select:none}
+table.lb thead th[aria-sort=ascending]::after{content:" \\25B2"}
+table.lb thead th[aria-sort=descending]::after{content:" \\25BC"}
+td.best{font-weight:bold;background:#eef6ee}
+ul.notes{font-size:.85em;color:#555}
+table.grid{border-collapse:collapse}table.grid td{vertical-align:top;padding:4px}
+.scroll{overflow-x:auto}
+figure{margin:0;width:300px}figure img{display:block;width:100%;image-rendering:pixelated}
+figure img.crop{margin-top:3px;width:50%}
+figcaption{font-size:.78em;color:#444;text-align:center;white-space:normal}
+.meta{font-size:.8em;color:#666}
+"""
+
+_JS = r"""
+(function(){
+  function key(cell){
+    var v = cell.getAttribute('data-v');
+    if (v !== null && v !== '') return parseFloat(v);
+    return null;
+  }
+  function sortTable(t, col, dir){
+    var tb = t.tBodies[0], rows = Array.prototype.slice.call(tb.rows);
+    var numeric = t.tHead.rows[0].cells[col].getAttribute('data-numeric') === '1';
+    rows.sort(function(a, b){
+      var ca = a.cells[col], cb = b.cells[col];
+      if (numeric){
+        var x = key(ca), y = key(cb);
+        if (x === null && y === null) return 0;
+        if (x === null) return 1;
+        if (y === null) return -1;
+        return dir === 'asc' ? x - y : y - x;
+      }
+      var s = ca.textContent.localeCompare(cb.textContent);
+      return dir === 'asc' ? s : -s;
+    });
+    rows.forEach(function(r){ tb.appendChild(r); });
+    var ths = t.tHead.rows[0].cells;
+    for (var i = 0; i < ths.length; i++) ths[i].removeAttribute('aria-sort');
+    ths[col].setAttribute('aria-sort', dir === 'asc' ? 'ascending' : 'descending');
+    t.setAttribute('data-sorted', col + ':' + dir);
+  }
+  document.querySelectorAll('table.sortable').forEach(function(t){
+    var ths = t.tHead.rows[0].cells;
+    for (var i = 0; i < ths.length; i++) (function(col){
+      ths[col].addEventListener('click', function(){
+        var cur = t.getAttribute('data-sorted') || '';
+        var better = ths[col].getAttribute('data-better');
+        var dir = better === 'down' ? 'asc' : 'desc';
+        if (ths[col].getAttribute('data-numeric') !== '1') dir = 'asc';
+        if (cur === col + ':' + dir) dir = dir === 'asc' ? 'desc' : 'asc';
+        sortTable(t, col, dir);
+      });
+    })(i);
+  });
+  var m = /(?:^#|[#&])sort=([^&]*)/.exec(window.location.hash || '');
+  if (m) decodeURIComponent(m[1]).split(',').forEach(function(spec){
+    var p = spec.split(':'), t = document.getElementById(p[0]);
+    if (t && p.length >= 2) sortTable(t, parseInt(p[1], 10), p[2] === 'asc' ? 'asc' : 'desc');
+  });
+  document.body.setAttribute('data-ready', '1');
+})();
+"""
+
+
+def _slug(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "-", s).strip("-").lower() or "x"
+
+
+def table_id(t: Table) -> str:
+    """The element id of a table (``t-<dataset>-<key>``), usable in ``#sort=``."""
+    return f"t-{_slug(t.dataset)}-{_slug(t.key)}"
+
+
+def _cell_html(c: Cell) -> str:
+    text = html.escape(_num(c, " ± ")) + (" &dagger;" if c.mark else "")
+    attrs = ""
+    if c.value is not None:
+        attrs += f' data-v="{c.value!r}"'
+    if c.best:
+        attrs += ' class="best"'
+    return f"<td{attrs}>{text}</td>"
+
+
+def _table_html(t: Table) -> str:
+    head = "".join(
+        f'<th data-numeric="{int(c.numeric)}" data-better="{c.better or ""}" title="click to sort">'
+        f"{html.escape(_header_text(c, 'html'))}</th>" for c in t.columns)
+    body = "\n".join("<tr>" + "".join(_cell_html(c) for c in row) + "</tr>" for row in t.rows)
+    notes = "".join(f"<li>{html.escape(n)}</li>" for n in t.notes)
+    return (f"<h3>{html.escape(t.title)}</h3>\n<div class=\"scroll\"><table class=\"lb sortable\" "
+            f"id=\"{table_id(t)}\"><thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
+            f"<ul class=\"notes\">{notes}</ul>")
+
+
+# ------------------------------------------------------------------------------------------------- images
+def _png_uri(img: np.ndarray) -> str:
+    import cv2
+
+    a = img[..., ::-1] if img.ndim == 3 else img
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
+    if not ok:
+        raise PanoScanError(f"cannot encode an image of shape {img.shape}")
+    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+def _read_png(path: Path | None) -> np.ndarray | None:
+    if path is None or not path.is_file():
+        return None
+    from benchmark.images import read_png
+
+    try:
+        img = read_png(path)
+    except PanoScanError:
+        return None
+    return img if img.ndim == 2 else img.mean(axis=2).astype(np.uint8)
+
+
+def choose_crop(ref: np.ndarray, valid: np.ndarray | None = None, size: int | None = None
+                ) -> tuple[int, int, int, int]:
+    """The square window ``(row, col, h, w)`` of the largest variance of ``ref`` where ``valid`` holds.
+
+    Windows are scored by variance times the valid fraction, on a grid of quarter-window steps; the side is
+    a quarter of the image height (at least 8 pixels) unless given.
+    """
+    r = np.asarray(ref, dtype=np.float64)
+    h, w = r.shape[:2]
+    s = int(size or max(8, h // 4))
+    s = max(1, min(s, h, w))
+    v = np.ones((h, w)) if valid is None else np.asarray(valid, dtype=np.float64)
+
+    def integral(a: np.ndarray) -> np.ndarray:
+        return np.pad(a.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+
+    i1, i2, iv = integral(r), integral(r * r), integral(v)
+    step = max(1, s // 4)
+    best, pos = -1.0, (0, 0)
+    n = float(s * s)
+    for i in range(0, h - s + 1, step):
+        for j in range(0, w - s + 1, step):
+            def box(a: np.ndarray) -> float:
+                return float(a[i + s, j + s] - a[i, j + s] - a[i + s, j] + a[i, j])
+            mean = box(i1) / n
+            var = max(box(i2) / n - mean * mean, 0.0)
+            score = var * box(iv) / n
+            if score > best:
+                best, pos = score, (i, j)
+    return pos[0], pos[1], s, s
+
+
+def _boxed(img: np.ndarray, crop: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(the image as RGB with the crop box drawn in red, the enlarged crop)."""
+    i, j, ch, cw = crop
+    rgb = np.repeat(img[..., None], 3, axis=2).copy()
+    t = 1 if img.shape[0] < 256 else 2
+    red = np.array([230, 30, 30], dtype=np.uint8)
+    i0, i1 = max(i - t, 0), min(i + ch + t, img.shape[0])
+    j0, j1 = max(j - t, 0), min(j + cw + t, img.shape[1])
+    rgb[i0:i0 + t, j0:j1] = red
+    rgb[i1 - t:i1, j0:j1] = red
+    rgb[i0:i1, j0:j0 + t] = red
+    rgb[i0:i1, j1 - t:j1] = red
+    zoom = max(1, 256 // max(ch, cw))
+    patch = img[i:i + ch, j:j + cw]
+    return rgb, np.repeat(np.repeat(patch, zoom, axis=0), zoom, axis=1)
+
+
+def _gt_image(run: Run, scene_id: str, data_dir: Path | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(GT luma uint8, GT mask) from the dataset when given, else from the results' _scenes/ folder."""
+    if data_dir is not None:
+        path = Path(data_dir) / "scenes" / f"{scene_id}.h5"
+        if path.is_file():
+            from benchmark.images import to_u8
+            from panoscan.format import Scene as SceneFile
+
+            try:
+                with SceneFile(path) as f:
+                    return to_u8(np.asarray(f.gt_luma)), np.asarray(f.gt_mask).astype(bool)
+            except Exception:  # a grid image is optional: fall back to the stored one
+                pass
+    return _read_png(run.scenes_dir / scene_id / "gt.png"), None
+
+
+def _caption(run: Run, scene_id: str) -> str:
+    rec = run.per_scene.get(scene_id) or {}
+    if rec.get("status") != "ok":
+        return f"{rec.get('status', 'missing')}"
+    parts = []
+    for name, spec in run.specs.items():
+        v = (rec.get("metrics") or {}).get(name)
+        if spec.get("kind") == "full_reference" and v is not None:
+            parts.append(f"{name.upper()} {v:.3g}")
+    return ", ".join(parts)
+
+
+def _grid_html(runs: list[Run], scenes: list[str] | None, data_dir: Path | None, n_default: int) -> str:
+    ds = runs[0].dataset
+    if scenes:
+        chosen = [s for s in scenes if any(s in r.per_scene for r in runs)]
+    else:
+        order: list[str] = []
+        for r in runs:
+            order += [s for s in r.scenes if s not in order and r.image(s) is not None]
+        chosen = order[:n_default]
+    if not chosen:
+        return f"<p class=\"meta\">No reconstructions stored for the qualitative grid of {html.escape(ds)}.</p>"
+    head = "<tr><th>scene</th><th>ground truth</th><th>event image</th>" + "".join(
+        f"<th>{html.escape(r.label)}{' &dagger;' if r.uses_gt_poses else ''}</th>" for r in runs) + "</tr>"
+    rows = []
+    for sid in chosen:
+        gt, gt_mask = _gt_image(runs[0], sid, data_dir)
+        events = _read_png(runs[0].scenes_dir / sid / "events.png")
+        recons = [_read_png(r.image(sid)) for r in runs]
+        ref = gt if gt is not None else events if events is not None else next(
+            (x for x in recons if x is not None), None)
+        cells = [f"<td><b>{html.escape(sid)}</b></td>"]
+        if ref is None:
+            rows.append("<tr>" + cells[0] + "<td colspan=\"99\">no images</td></tr>")
+            continue
+        valid = gt_mask if gt_mask is not None else (events > 0) if events is not None else None
+        crop = choose_crop(ref.astype(np.float64) / 255.0, valid)
+        for img, cap, cls in [(gt, "ground truth", "gt"), (events, "accumulated events", "events")] + [
+                (img, f"{r.label}: {_caption(r, sid)}", "method") for r, img in zip(runs, recons)]:
+            if img is None or img.shape != ref.shape:
+                cells.append(f"<td class=\"{cls}\"><figcaption>{html.escape(cap)}: not available</figcaption></td>")
+                continue
+            full, zoom = _boxed(img, crop)
+            cells.append(f"<td class=\"{cls}\"><figure><img class=\"full\" alt=\"{html.escape(cap)}\" "
+                         f"src=\"{_png_uri(full)}\"><img class=\"crop\" alt=\"crop of {html.escape(cap)}\" "
+                         f"src=\"{_png_uri(zoom)}\"><figcaption>{html.escape(cap)}</figcaption></figure></td>")
+        rows.append("<tr>" + "".join(cells) + "</tr>")
+    return (f"<h3>Qualitative comparison</h3><p class=\"meta\">red box: the crop enlarged below each "
+            f"panorama</p>\n<div class=\"scroll\"><table class=\"grid\" id=\"grid-{_slug(ds)}\">{head}\n"
+            + "\n".join(rows) + "</table></div>")
+
+
+def _meta_html(runs: list[Run]) -> str:
+    items = []
+    for r in runs:
+        p = r.summary.get("provenance") or {}
+        mach = (p.get("machine") or {}).get("node", "?")
+        items.append(f"<li>{html.escape(r.label)} on {html.escape(r.dataset)}/{html.escape(str(r.summary.get('split')))}: "
+                     f"panoscan {html.escape(str(p.get('panoscan_version', '?')))}, git "
+                     f"{html.escape(str(p.get('git_hash', '?'))[:12])}, {html.escape(str(mach))}, "
+                     f"{html.escape(str(p.get('created', '?')))}, alignment "
+                     f"{html.escape(str(r.summary.get('alignment', '?')))}</li>")
+    return "<ul class=\"meta\">" + "".join(items) + "</ul>"
+
+
+def render_html(runs: list[Run], scenes: list[str] | None = None, data_dir: str | Path | None = None,
+                grid_scenes: int = DEFAULT_GRID_SCENES, title: str = "PanoScan leaderboard") -> str:
+    """The whole page as a string.
+
+    Args:
+        runs: the loaded runs (any number of datasets).
+        scenes: scene ids of the qualitative grid (default: the first ``grid_scenes`` with images).
+        data_dir: the dataset folder, for ground-truth images and masks (else the harness's stored gt.png).
+        grid_scenes: how many scenes the grid shows by default.
+        title: the page title.
+    """
+    if not runs:
+        raise PanoScanError("no results to show")
+    tables = build_tables(runs)
+    body = [f"<h1>{html.escape(title)}</h1>"]
+    for ds in sorted({r.dataset for r in runs}):
+        group = [r for r in runs if r.dataset == ds]
+        body.append(f"<h2>{html.escape(ds)}</h2>")
+        body += [_table_html(t) for t in tables if t.dataset == ds]
+        body.append(_grid_html(group, scenes, Path(data_dir) if data_dir else None, grid_scenes))
+        body.append("<h3>Runs</h3>" + _meta_html(group))
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{html.escape(title)}</title><style>{_CSS}</style></head>\n<body>\n"
+            + "\n".join(body) + f"\n<script>{_JS}</script>\n</body></html>\n")

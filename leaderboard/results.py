@@ -1,0 +1,139 @@
+"""Reading result files: ``summary.json`` of each run and, where they add detail, the per-scene JSONs.
+
+The leaderboard imports no metric code: everything it needs (each metric's kind, direction, range and
+unit, whether a method used ground-truth poses) is recorded in the summaries by the harness.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from panoscan.errors import PanoScanError
+
+__all__ = ["Run", "load_runs", "SUPPORTED_SCHEMA"]
+
+#: The newest summary schema this leaderboard reads.
+SUPPORTED_SCHEMA = 1
+
+
+@dataclass
+class Run:
+    """One method's run on one dataset, as read from its ``summary.json``.
+
+    Attributes:
+        dataset: the dataset's name.
+        label: the row name (the method's name unless the run was labelled).
+        method: the method record (name, version, config, uses_gt_poses, requires).
+        specs: metric name -> {kind, higher_is_better, range, unit}.
+        scenes: scene ids of the run, in order.
+        per_scene: scene id -> {status, metrics, timings, peak_memory_mb, reconstruction, error}.
+        dir: the run's folder (reconstructions/ is inside, the dataset's _scenes/ beside it).
+        summary: the raw summary.
+    """
+
+    dataset: str
+    label: str
+    method: dict[str, Any]
+    specs: dict[str, dict[str, Any]]
+    scenes: list[str]
+    per_scene: dict[str, dict[str, Any]]
+    dir: Path
+    summary: dict[str, Any] = field(repr=False, default_factory=dict)
+
+    @property
+    def uses_gt_poses(self) -> bool:
+        """Whether the method read ground-truth poses (its rows are marked)."""
+        return bool(self.method.get("uses_gt_poses", False))
+
+    def status_counts(self) -> dict[str, int]:
+        """Scenes per status (ok, error, timeout)."""
+        out = {"ok": 0, "error": 0, "timeout": 0}
+        for rec in self.per_scene.values():
+            out[rec.get("status", "error")] = out.get(rec.get("status", "error"), 0) + 1
+        return out
+
+    def values(self, metric: str) -> list[float]:
+        """The metric's values over the successful scenes that have one."""
+        out = []
+        for rec in self.per_scene.values():
+            v = (rec.get("metrics") or {}).get(metric)
+            if rec.get("status") == "ok" and v is not None:
+                out.append(float(v))
+        return out
+
+    def image(self, scene_id: str) -> Path | None:
+        """The stored 8-bit reconstruction of a scene, when it exists."""
+        rec = self.per_scene.get(scene_id) or {}
+        rel = (rec.get("reconstruction") or {}).get("luma")
+        path = self.dir / rel if rel else self.dir / "reconstructions" / f"{scene_id}.png"
+        return path if path.is_file() else None
+
+    @property
+    def scenes_dir(self) -> Path:
+        """The dataset's shared folder of per-scene images (ground truth, event image)."""
+        return self.dir.parent / "_scenes"
+
+
+def _find_summaries(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise PanoScanError(f"results path {path} does not exist")
+    found = sorted(p for p in path.rglob("summary.json")
+                   if not any(part.startswith(("_", ".")) for part in p.relative_to(path).parts[:-1]))
+    if not found:
+        raise PanoScanError(f"{path}: no summary.json found (expected RESULTS/<dataset>/<method>/summary.json "
+                            "written by `panoscan bench`)")
+    return found
+
+
+def _read(path: Path) -> Run:
+    try:
+        s = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise PanoScanError(f"{path}: not a readable summary ({exc})") from None
+    if not isinstance(s, dict) or s.get("kind") != "panoscan.summary":
+        raise PanoScanError(f"{path}: not a PanoScan summary (kind {s.get('kind') if isinstance(s, dict) else None!r}"
+                            ", expected 'panoscan.summary')")
+    version = s.get("schema_version")
+    if not isinstance(version, int) or version > SUPPORTED_SCHEMA:
+        raise PanoScanError(f"{path}: summary schema version {version!r}; this leaderboard reads <= "
+                            f"{SUPPORTED_SCHEMA} (upgrade panoscan)")
+    for key in ("dataset", "method", "metric_specs", "scenes", "per_scene"):
+        if key not in s:
+            raise PanoScanError(f"{path}: summary lacks the field {key!r}")
+    per_scene = {sid: dict(rec) for sid, rec in s["per_scene"].items()}
+    for sid, rec in per_scene.items():  # error details live in the per-scene files
+        if rec.get("status") != "ok" and "error" not in rec:
+            detail = path.parent / f"{sid}.json"
+            try:
+                rec["error"] = json.loads(detail.read_text()).get("error")
+            except (OSError, json.JSONDecodeError):
+                rec["error"] = next((f for f in s.get("failures", []) if f.get("scene_id") == sid), None)
+    label = str(s.get("label") or s["method"].get("name"))
+    return Run(dataset=str(s["dataset"]), label=label, method=dict(s["method"]), specs=dict(s["metric_specs"]),
+               scenes=list(s["scenes"]), per_scene=per_scene, dir=path.parent, summary=s)
+
+
+def load_runs(paths: list[str | Path] | tuple[str | Path, ...]) -> list[Run]:
+    """Every run under the given paths (results roots, dataset or method folders, or summary files).
+
+    Raises:
+        PanoScanError: a path holds no summary, a summary is unreadable or newer than supported, or two
+            summaries claim the same dataset and label.
+    """
+    if not paths:
+        raise PanoScanError("no results path given")
+    runs: dict[tuple[str, str], Run] = {}
+    for p in paths:
+        for sp in _find_summaries(Path(p)):
+            run = _read(sp)
+            key = (run.dataset, run.label)
+            if key in runs and runs[key].dir.resolve() != run.dir.resolve():
+                raise PanoScanError(f"two runs of {run.label!r} on {run.dataset!r}: {runs[key].dir} and {run.dir} "
+                                    "(give one of them)")
+            runs[key] = run
+    return sorted(runs.values(), key=lambda r: (r.dataset, r.label))

@@ -1,0 +1,422 @@
+"""Leaderboard tables from result files: Markdown, CSV and LaTeX (booktabs); HTML lives in :mod:`.html`.
+
+Tables (one set per dataset):
+
+- one per metric kind that the runs recorded: ``full_reference`` (Table 1 of the paper: methods x PSNR /
+  SSIM / LPIPS), ``reference_free`` and ``trajectory`` (shown only when some value exists); columns with
+  higher-is-better metrics first, then lower-is-better ones, each group in registry order. Each cell is the
+  mean ± standard deviation (population, ddof 0) over the scenes the method reconstructed; the best mean
+  of each column is marked by the metric's recorded direction (``higher_is_better``); methods that read
+  ground-truth poses carry a dagger; every row counts its failed and timed-out scenes, which are never
+  averaged in;
+- ``timing`` (Table 3): the mean time of each stage the methods report, set-up, event reading,
+  end-to-end time (event loading to final panorama), peak memory of the method's process;
+- per scene: a long CSV, one row per method x scene with every metric, the timings and the error.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from leaderboard.results import Run
+from panoscan.errors import PanoScanError, unknown_name
+
+__all__ = ["Cell", "Column", "Table", "metric_table", "timing_table", "build_tables", "per_scene_rows",
+           "to_markdown", "to_latex", "to_csv", "per_scene_csv", "render", "FORMATS", "KIND_TITLES"]
+
+FORMATS: tuple[str, ...] = ("md", "csv", "latex", "html")
+KIND_TITLES: dict[str, str] = {
+    "full_reference": "Full-reference metrics (ground-truth panorama)",
+    "reference_free": "Reference-free metrics",
+    "trajectory": "Trajectory metrics",
+}
+_KIND_ORDER = ("full_reference", "reference_free", "trajectory")
+
+
+@dataclass
+class Column:
+    """A column header: its text, optional unit and the direction that is better (``up``/``down``)."""
+
+    text: str
+    unit: str = ""
+    better: str | None = None
+    numeric: bool = True
+
+
+@dataclass
+class Cell:
+    """One table cell: a number (with optional ± std) or a text; ``best`` marks the column's best.
+
+    Numbers are printed with ``decimals`` places, or, when ``decimals`` is None, with three significant
+    digits (timings).
+    """
+
+    value: float | None = None
+    std: float | None = None
+    decimals: int | None = 3
+    text: str | None = None
+    best: bool = False
+    mark: bool = False  # the dagger of methods that use ground-truth poses
+
+    @property
+    def sort_value(self) -> float | None:
+        """The number to sort by (None for text or missing)."""
+        return self.value
+
+
+@dataclass
+class Table:
+    """A titled table for one dataset."""
+
+    key: str
+    title: str
+    dataset: str
+    columns: list[Column]
+    rows: list[list[Cell]]
+    notes: list[str] = field(default_factory=list)
+
+
+def _decimals(means: list[float | None]) -> int:
+    """Three decimals for a column whose values are all below 10 in magnitude (SSIM, LPIPS), else two."""
+    vals = [abs(m) for m in means if m is not None]
+    return 3 if vals and max(vals) < 10 else 2
+
+
+def _stats(values: list[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    mean = sum(values) / len(values)
+    var = sum((v - mean) ** 2 for v in values) / len(values)
+    return mean, math.sqrt(var)
+
+
+def _mark_best(rows: list[list[Cell]], col: int, higher: bool) -> None:
+    vals = [r[col].value for r in rows if r[col].value is not None]
+    if not vals:
+        return
+    best = max(vals) if higher else min(vals)
+    for r in rows:
+        v = r[col].value
+        if v is not None and abs(v - best) <= 1e-12 * max(1.0, abs(best)):
+            r[col].best = True
+
+
+def _method_cell(run: Run) -> Cell:
+    return Cell(text=run.label, mark=run.uses_gt_poses)
+
+
+def _count_cells(run: Run) -> list[Cell]:
+    c = run.status_counts()
+    total = len(run.per_scene)
+    return [Cell(value=float(c["ok"]), text=f"{c['ok']}/{total}", decimals=0),
+            Cell(value=float(c["error"]), decimals=0), Cell(value=float(c["timeout"]), decimals=0)]
+
+
+_COUNT_COLUMNS = [Column("scenes ok"), Column("failed"), Column("timed out")]
+
+
+def _metric_names(runs: list[Run], kind: str) -> tuple[list[str], dict[str, dict[str, Any]]]:
+    names: dict[str, dict[str, Any]] = {}
+    for run in runs:
+        for name, spec in run.specs.items():
+            if spec.get("kind") == kind and name not in names:
+                names[name] = spec
+    return list(names), names
+
+
+def metric_table(runs: list[Run], kind: str) -> Table | None:
+    """The table of one metric kind for runs of one dataset; None when no run has such a metric.
+
+    Tables other than ``full_reference`` are also None when no scene has a value.
+    """
+    if not runs:
+        return None
+    names, specs = _metric_names(runs, kind)
+    names.sort(key=lambda n: not specs[n].get("higher_is_better"))  # stable: higher-is-better columns first
+    if not names:
+        return None
+    if kind != "full_reference" and not any(run.values(n) for run in runs for n in names):
+        return None
+    columns = [Column("method", numeric=False)]
+    for n in names:
+        spec = specs[n]
+        columns.append(Column(n.upper(), unit=spec.get("unit", ""),
+                              better="up" if spec.get("higher_is_better") else "down"))
+    columns += _COUNT_COLUMNS
+    rows = []
+    partial = []
+    for run in runs:
+        row = [_method_cell(run)]
+        ok = run.status_counts()["ok"]
+        for n in names:
+            vals = run.values(n)
+            mean, std = _stats(vals)
+            row.append(Cell(value=mean, std=std))
+            if 0 < len(vals) < ok or (ok and not vals):
+                partial.append(f"{run.label}: {n} on {len(vals)} of {ok} reconstructed scenes")
+        rows.append(row + _count_cells(run))
+    for i, n in enumerate(names, start=1):
+        dec = _decimals([r[i].value for r in rows])
+        for r in rows:
+            r[i].decimals = dec
+        _mark_best(rows, i, bool(specs[n].get("higher_is_better")))
+    notes = ["mean ± std over the scenes each method reconstructed; best in each column marked by the "
+             "metric's direction (↑ higher is better, ↓ lower is better)"]
+    if any(r.uses_gt_poses for r in runs):
+        notes.append("† uses ground-truth poses")
+    if partial:
+        notes.append("metric missing on some scenes (a metric error, recorded per scene): " + "; ".join(partial))
+    notes += _failure_notes(runs)
+    return Table(key=kind, title=KIND_TITLES.get(kind, kind), dataset=runs[0].dataset, columns=columns,
+                 rows=rows, notes=notes)
+
+
+def _failure_notes(runs: list[Run]) -> list[str]:
+    out = []
+    for run in runs:
+        for sid in run.scenes:
+            rec = run.per_scene.get(sid) or {}
+            if rec.get("status", "ok") != "ok":
+                err = rec.get("error") or {}
+                msg = str(err.get("message") or "").splitlines()[0][:160] if err.get("message") else ""
+                out.append(f"{run.label} / {sid}: {rec.get('status')} ({err.get('type', '?')}: {msg})")
+    return ["failures: " + "; ".join(out)] if out else []
+
+
+def _timing_values(run: Run, key: str, stage: bool = False) -> list[float]:
+    out = []
+    for rec in run.per_scene.values():
+        if rec.get("status") != "ok":
+            continue
+        tim = rec.get("timings") or {}
+        v = (tim.get("stages") or {}).get(key) if stage else tim.get(key)
+        if v is not None:
+            out.append(float(v))
+    return out
+
+
+def _memory_values(run: Run) -> list[float]:
+    return [float(rec["peak_memory_mb"]) for rec in run.per_scene.values()
+            if rec.get("status") == "ok" and rec.get("peak_memory_mb") is not None]
+
+
+def timing_table(runs: list[Run]) -> Table | None:
+    """The Table-3 style timing table (seconds per scene, peak memory in MiB) for runs of one dataset."""
+    if not runs:
+        return None
+    stages: list[str] = []
+    for run in runs:
+        for rec in run.per_scene.values():
+            for k in ((rec.get("timings") or {}).get("stages") or {}):
+                if k not in stages:
+                    stages.append(k)
+    columns = [Column("method", numeric=False), Column("setup", "s", "down")]
+    columns += [Column(s, "s", "down") for s in stages]
+    columns += [Column("event I/O", "s", "down"), Column("end-to-end", "s", "down"),
+                Column("peak memory", "MiB", "down"), Column("scenes ok")]
+    rows = []
+    for run in runs:
+        row = [_method_cell(run)]
+        for key, stage in [("setup_s", False)] + [(s, True) for s in stages] + [("event_io_s", False),
+                                                                              ("end_to_end_s", False)]:
+            mean, std = _stats(_timing_values(run, key, stage))
+            row.append(Cell(value=mean, std=std, decimals=None))
+        mem = _memory_values(run)
+        row.append(Cell(value=max(mem) if mem else None, decimals=0))
+        c = run.status_counts()
+        row.append(Cell(value=float(c["ok"]), text=f"{c['ok']}/{len(run.per_scene)}", decimals=0))
+        rows.append(row)
+    n = len(columns)
+    _mark_best(rows, n - 3, higher=False)
+    _mark_best(rows, n - 2, higher=False)
+    notes = ["seconds per scene, mean ± std over the reconstructed scenes; end-to-end = from event loading "
+             "to the final panorama (set-up such as loading weights not included); peak memory = the largest "
+             "resident set of the method's process (max over scenes); timings depend on the machine "
+             "recorded in each summary"]
+    if any(r.uses_gt_poses for r in runs):
+        notes.append("† uses ground-truth poses")
+    return Table(key="timing", title="Run time and memory", dataset=runs[0].dataset, columns=columns,
+                 rows=rows, notes=notes)
+
+
+def build_tables(runs: list[Run]) -> list[Table]:
+    """Every table, dataset by dataset (metric kinds first, then timing)."""
+    out: list[Table] = []
+    for ds in sorted({r.dataset for r in runs}):
+        group = [r for r in runs if r.dataset == ds]
+        kinds = list(_KIND_ORDER) + sorted({s.get("kind") for r in group for s in r.specs.values()
+                                            if s.get("kind") not in _KIND_ORDER})
+        for kind in kinds:
+            t = metric_table(group, kind)
+            if t is not None:
+                out.append(t)
+        t = timing_table(group)
+        if t is not None:
+            out.append(t)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- per scene
+def per_scene_rows(runs: list[Run]) -> tuple[list[str], list[list[Any]]]:
+    """A long table: one row per method x scene, every metric, the timings, peak memory and the error."""
+    metrics: list[str] = []
+    for kind in _KIND_ORDER:
+        for run in runs:
+            for n, s in run.specs.items():
+                if s.get("kind") == kind and n not in metrics:
+                    metrics.append(n)
+    for run in runs:
+        metrics += [n for n in run.specs if n not in metrics]
+    header = ["dataset", "method", "gt_poses", "scene_id", "status", *metrics, "setup_s", "end_to_end_s",
+              "event_io_s", "peak_memory_mb", "error_type", "error_message"]
+    rows = []
+    for run in runs:
+        for sid in run.scenes:
+            rec = run.per_scene.get(sid) or {}
+            m = rec.get("metrics") or {}
+            tim = rec.get("timings") or {}
+            err = rec.get("error") or {}
+            rows.append([run.dataset, run.label, int(run.uses_gt_poses), sid, rec.get("status", "error"),
+                         *[m.get(n) for n in metrics], tim.get("setup_s"), tim.get("end_to_end_s"),
+                         tim.get("event_io_s"), rec.get("peak_memory_mb"), err.get("type"),
+                         (err.get("message") or "").splitlines()[0] if err.get("message") else None])
+    return header, rows
+
+
+def per_scene_csv(runs: list[Run]) -> str:
+    """The per-scene table as CSV (empty fields for missing values)."""
+    header, rows = per_scene_rows(runs)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow(["" if v is None else (repr(v) if isinstance(v, float) else v) for v in r])
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------------------------------------- rendering
+def _num(cell: Cell, pm: str) -> str:
+    if cell.text is not None:
+        return cell.text
+    if cell.value is None:
+        return "–"
+    if cell.decimals is None:
+        s = f"{cell.value:.3g}"
+        return s + (f"{pm}{cell.std:.2g}" if cell.std is not None else "")
+    s = f"{cell.value:.{cell.decimals}f}"
+    if cell.std is not None:
+        s += f"{pm}{cell.std:.{cell.decimals}f}"
+    return s
+
+
+def _header_text(col: Column, fmt: str) -> str:
+    unit = f" [{col.unit}]" if col.unit else ""
+    if fmt == "latex":
+        arrow = {"up": r" $\uparrow$", "down": r" $\downarrow$"}.get(col.better or "", "")
+        return _tex(col.text + unit) + arrow
+    arrow = {"up": " ↑", "down": " ↓"}.get(col.better or "", "")
+    return col.text + unit + arrow
+
+
+def to_markdown(tables: list[Table]) -> str:
+    """All tables as GitHub Markdown (best in bold, † for ground-truth-pose methods)."""
+    parts = []
+    for t in tables:
+        head = [_header_text(c, "md") for c in t.columns]
+        lines = [f"### {t.dataset}: {t.title}", "", "| " + " | ".join(head) + " |",
+                 "|" + "|".join(":---" if not c.numeric else "---:" for c in t.columns) + "|"]
+        for row in t.rows:
+            cells = []
+            for c in row:
+                s = _num(c, " ± ").replace("|", "\\|") + (" †" if c.mark else "")
+                cells.append(f"**{s}**" if c.best else s)
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+        lines += [f"- {n}" for n in t.notes]
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts) + "\n"
+
+
+_TEX = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
+        "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "±": r"$\pm$", "†": r"$^\dagger$",
+        "↑": r"$\uparrow$", "↓": r"$\downarrow$", "–": "--"}
+
+
+def _tex(s: str) -> str:
+    return "".join(_TEX.get(ch, ch) for ch in str(s))
+
+
+def to_latex(tables: list[Table]) -> str:
+    """All tables as LaTeX ``table`` environments with booktabs rules (the preamble needs booktabs)."""
+    parts = ["% PanoScan leaderboard; needs \\usepackage{booktabs}"]
+    for t in tables:
+        spec = "".join("r" if c.numeric else "l" for c in t.columns)
+        lines = [r"\begin{table}[t]", r"\centering", rf"\caption{{{_tex(t.dataset)}: {_tex(t.title)}}}",
+                 rf"\label{{tab:{_tex(t.dataset).replace(chr(92), '')}-{t.key}}}".replace("_", "-"),
+                 rf"\begin{{tabular}}{{{spec}}}", r"\toprule",
+                 " & ".join(_header_text(c, "latex") for c in t.columns) + r" \\", r"\midrule"]
+        for row in t.rows:
+            cells = []
+            for c in row:
+                s = _tex(_num(c, " ± ")) + (r"$^\dagger$" if c.mark else "")
+                cells.append(rf"\textbf{{{s}}}" if c.best else s)
+            lines.append(" & ".join(cells) + r" \\")
+        lines += [r"\bottomrule", r"\end{tabular}"]
+        if t.notes:
+            lines.append(r"\par\footnotesize " + _tex(" ".join(n if n.endswith(".") else n + "." for n in t.notes)))
+        lines.append(r"\end{table}")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts) + "\n"
+
+
+def to_csv(table: Table) -> str:
+    """One table as CSV: numbers unformatted (mean and std in separate columns)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    head = []
+    for c in table.columns:
+        name = c.text + (f" [{c.unit}]" if c.unit else "")
+        head += [name, f"{name} std"] if c.numeric and c.better else [name]
+    w.writerow(["dataset", *head, "best"])
+    for row in table.rows:
+        out: list[Any] = [table.dataset]
+        best = []
+        for col, c in zip(table.columns, row):
+            if not col.numeric:
+                out.append(c.text + (" †" if c.mark else ""))
+            elif col.better:
+                out += ["" if c.value is None else repr(c.value), "" if c.std is None else repr(c.std)]
+            else:
+                out.append("" if c.value is None else (int(c.value) if c.decimals == 0 else repr(c.value)))
+            if c.best:
+                best.append(col.text)
+        w.writerow(out + [";".join(best)])
+    return buf.getvalue()
+
+
+def render(runs: list[Run], fmt: str = "md", **html_options: Any) -> str:
+    """The leaderboard in one format.
+
+    ``md`` and ``latex``: every table; ``csv``: the per-scene table; ``html``: one self-contained page
+    (options go to :func:`leaderboard.html.render_html`).
+
+    Raises:
+        UnknownNameError: unknown format.
+        PanoScanError: no runs.
+    """
+    if fmt not in FORMATS:
+        raise unknown_name("leaderboard format", fmt, FORMATS)
+    if not runs:
+        raise PanoScanError("no results to show")
+    if fmt == "csv":
+        return per_scene_csv(runs)
+    if fmt == "html":
+        from leaderboard.html import render_html
+
+        return render_html(runs, **html_options)
+    tables = build_tables(runs)
+    return to_markdown(tables) if fmt == "md" else to_latex(tables)

@@ -1,0 +1,98 @@
+"""Benchmark a registered method on a split of a dataset and write the result files.
+
+Each scene runs in its own child process (``--workers`` at a time, ``--timeout`` seconds each); it is scored
+with every applicable registered metric and written to RESULTS/<dataset>/<method>/<scene_id>.json, with a
+summary.json per run. A rerun skips scenes already scored with the same method, configuration, alignment and
+metric set.
+
+Exit status: 0 when the run completed, even if some scenes failed: failures and time-outs are recorded
+in the result files and listed at the end (and in --json). With --strict, any failed scene makes the exit
+status 3. Bad arguments (unknown method, metric or scene, a folder that is not a dataset) exit with 1.
+
+Examples:
+  panoscan bench --method accumulate --data demo-output/dataset
+  panoscan bench --method gray --data DIR --split val --scenes s0001 s0002 --workers 2 --timeout 600
+  panoscan bench --method accumulate --data DIR --method-arg percentile=98 --label accumulate-p98
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from panoscan.commands._out import emit, table
+
+NAME = "bench"
+HELP = "run a method over a dataset split, score it, write results"
+
+EXIT_FAILURES = 3
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``panoscan bench``."""
+    p.add_argument("--method", required=True, help="a registered method (see `panoscan ls methods`)")
+    p.add_argument("--data", required=True, metavar="DIR", help="the dataset folder")
+    p.add_argument("--split", default="test", help="which split (default: test)")
+    p.add_argument("--scenes", nargs="+", metavar="ID", default=None, help="only these scenes of the split")
+    p.add_argument("--method-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a field of the method's Config (repeatable)")
+    p.add_argument("--workers", type=int, default=1, metavar="K", help="scenes run at a time (default 1)")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="seconds per scene for the method before it is killed (default: none)")
+    p.add_argument("--out", default="results", metavar="RESULTS", help="results root (default: results)")
+    p.add_argument("--alignment", default="none", choices=("none", "affine", "histogram"),
+                   help="alignment before full-reference metrics (default none, the paper's protocol)")
+    p.add_argument("--metrics", nargs="+", default=None, metavar="NAME",
+                   help="metrics to compute (default: every registered one that applies); naming a "
+                        "reference-free metric computes it on synthetic scenes too")
+    p.add_argument("--label", default=None, help="results folder / leaderboard row name (default: method)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="thread count (OMP/MKL/Numba) of each scene's process")
+    p.add_argument("--strict", action="store_true", help=f"exit {EXIT_FAILURES} when any scene failed")
+
+
+def _fmt(v: float | None) -> str:
+    if v is None or not math.isfinite(v):
+        return "-"
+    return f"{v:.4g}" if abs(v) < 1000 else f"{v:.0f}"
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark."""
+    from benchmark.harness import run_benchmark
+    from panoscan.config import parse_overrides
+
+    result = run_benchmark(args.method, args.data, split=args.split, scene_ids=args.scenes,
+                           method_args=parse_overrides(args.method_arg), workers=args.workers,
+                           timeout_s=args.timeout, out_dir=args.out, metrics=args.metrics,
+                           alignment=args.alignment, label=args.label, threads=args.threads,
+                           progress=not (args.quiet or args.json))
+    s = result.summary
+    c = s["counts"]
+    rows, not_applicable = [], []
+    for name, agg in s["aggregate"].items():
+        spec = s["metric_specs"][name]
+        if agg["n"] == 0 and agg["n_failed"] == 0:
+            not_applicable.append(name)
+            continue
+        arrow = "higher" if spec["higher_is_better"] else "lower"
+        rows.append([name, _fmt(agg["mean"]), _fmt(agg["std"]), str(agg["n"]), str(agg["n_failed"]),
+                     f"{arrow} is better", spec["kind"]])
+    tim = s["timing"]
+    text = [f"{s['label']} on {s['dataset']}/{s['split']}: {c['ok']}/{c['total']} scenes ok, "
+            f"{c['error']} failed, {c['timeout']} timed out, {c['skipped']} skipped (already scored)"]
+    if rows:
+        text += ["", table(rows, ["metric", "mean", "std", "n", "n failed", "direction", "kind"])]
+    text += ["", f"end-to-end {_fmt(tim['end_to_end_s']['mean'])} s/scene (mean), peak memory "
+                 f"{_fmt(tim['peak_memory_mb']['max'])} MiB (max)"]
+    if not_applicable:
+        text += ["", "not applicable to these scenes: " + ", ".join(not_applicable)]
+    if s["metrics_unavailable"]:
+        text += ["", "metrics not available: " + "; ".join(f"{k} ({v})" for k, v in
+                                                        s["metrics_unavailable"].items())]
+    if s["failures"]:
+        text += ["", f"FAILED SCENES ({len(s['failures'])}):"]
+        text += [f"  {f['scene_id']}: {f['status']}: {f['type']}: {f['message']}" for f in s["failures"]]
+    text += ["", f"results: {result.method_dir}  (summary: {result.summary_path})"]
+    emit(args, {"summary_path": str(result.summary_path), **s}, "\n".join(text))
+    return EXIT_FAILURES if (args.strict and s["failures"]) else 0

@@ -1,0 +1,56 @@
+"""Turn benchmark results into leaderboard tables: Markdown, CSV (per scene), LaTeX or one HTML page.
+
+RESULTS may be a results root (every RESULTS/<dataset>/<method>/summary.json below it), a dataset or method
+folder, or summary files. Tables: one per metric kind recorded (full-reference as in the paper's Table 1,
+reference-free, trajectory), best of each column marked by the metric's direction, methods that use
+ground-truth poses marked with a dagger, failures and time-outs counted; and a timing table (Table 3).
+The HTML page is self-contained (sortable tables, a qualitative grid with zoomed crops).
+
+Examples:
+  panoscan leaderboard results
+  panoscan leaderboard results/demo --format latex --out table.tex
+  panoscan leaderboard results --format html --out leaderboard.html --data demo-output/dataset --scenes s0003
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from panoscan.commands._out import emit, say
+
+NAME = "leaderboard"
+HELP = "tables (md, csv, latex) or an HTML page from benchmark results"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``panoscan leaderboard``."""
+    p.add_argument("results", nargs="+", metavar="RESULTS", help="results folders or summary.json files")
+    p.add_argument("--format", default="md", choices=("md", "csv", "latex", "html"),
+                   help="output format (default md; csv = the per-scene table)")
+    p.add_argument("--out", default=None, metavar="PATH", help="write here instead of stdout")
+    p.add_argument("--scenes", nargs="+", default=None, metavar="ID", help="scenes of the HTML grid")
+    p.add_argument("--data", default=None, metavar="DIR", help="the dataset folder (ground-truth images)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Render the leaderboard."""
+    from leaderboard.results import load_runs
+    from leaderboard.tables import render
+
+    runs = load_runs(args.results)
+    opts = {"scenes": args.scenes, "data_dir": args.data} if args.format == "html" else {}
+    text = render(runs, args.format, **opts)
+    info = {"runs": [{"dataset": r.dataset, "label": r.label, "dir": str(r.dir)} for r in runs],
+            "format": args.format}
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text, encoding="utf-8")
+        info["out"] = str(out)
+        emit(args, info, f"wrote {out} ({len(runs)} runs, {args.format})")
+    elif args.json:
+        emit(args, {**info, "text": text})
+    else:
+        say(args, text.rstrip("\n"))
+    return 0

@@ -1,0 +1,267 @@
+"""Leaderboard output for a hand-written fixture of results: 3 methods x 3 scenes with failures."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmark.images import write_png
+from leaderboard.html import render_html, table_id
+from leaderboard.results import load_runs
+from leaderboard.tables import build_tables, per_scene_csv, render, to_csv, to_latex, to_markdown
+from panoscan.cli import main
+from panoscan.errors import PanoScanError
+
+SCENES = ["s1", "s2", "s3"]
+SPECS = {
+    "up": {"kind": "full_reference", "higher_is_better": True, "range": [0.0, None], "unit": "dB"},
+    "down": {"kind": "full_reference", "higher_is_better": False, "range": [0.0, 1.0], "unit": ""},
+    "rf": {"kind": "reference_free", "higher_is_better": True, "range": [-1.0, 1.0], "unit": ""},
+    "traj": {"kind": "trajectory", "higher_is_better": False, "range": [0.0, 180.0], "unit": "deg"},
+}
+# method -> (uses_gt_poses, {scene: (status, up, down, rf, end_to_end_s, peak_mb)})
+METHODS = {
+    "alpha": (True, {"s1": ("ok", 20.0, 0.30, None, 1.0, 500.0), "s2": ("ok", 22.0, 0.20, None, 2.0, 520.0),
+                     "s3": ("ok", 24.0, 0.40, None, 3.0, 510.0)}),
+    "beta": (False, {"s1": ("ok", 25.0, 0.50, 0.2, 0.5, 300.0), "s2": ("timeout", None, None, None, None, None),
+                     "s3": ("ok", 27.0, 0.60, 0.4, 0.7, 310.0)}),
+    "gamma_c": (False, {"s1": ("ok", 10.0, 0.10, None, 5.0, 900.0), "s2": ("ok", 11.0, 0.15, None, 6.0, 950.0),
+                        "s3": ("error", None, None, None, None, None)}),
+}
+
+
+def _expected(method, col):
+    idx = {"up": 1, "down": 2, "rf": 3, "e2e": 4}[col]
+    vals = [r[idx] for r in METHODS[method][1].values() if r[0] == "ok" and r[idx] is not None]
+    return float(np.mean(vals)), float(np.std(vals))
+
+
+def write_fixture(root: Path) -> Path:
+    """RESULTS/<dataset>/<method>/{summary.json, <scene>.json, reconstructions/} and _scenes/ images."""
+    ds = root / "fix"
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0, 1, (32, 64)).astype(np.float32)
+    for sid in SCENES:
+        write_png(ds / "_scenes" / sid / "gt.png", base)
+        write_png(ds / "_scenes" / sid / "events.png", (base > 0.7).astype(np.float32))
+    for name, (gt_poses, scenes) in METHODS.items():
+        mdir = ds / name
+        per_scene, failures = {}, []
+        for k, (sid, (status, up, down, rf, e2e, mem)) in enumerate(scenes.items()):
+            rec: dict = {"status": status, "metrics": {}, "timings": {}, "peak_memory_mb": mem}
+            if status == "ok":
+                rec["metrics"] = {"up": up, "down": down, **({"rf": rf} if rf is not None else {})}
+                rec["timings"] = {"setup_s": 0.1, "end_to_end_s": e2e, "event_io_s": 0.01,
+                                  "stages": {"map": e2e / 2, **({"solve": e2e / 4} if name == "alpha" else {})}}
+                rec["reconstruction"] = {"luma": f"reconstructions/{sid}.png"}
+                write_png(mdir / "reconstructions" / f"{sid}.png", np.clip(base + 0.1 * k, 0, 1))
+                err = None
+            else:
+                err = {"type": "Timeout" if status == "timeout" else "ValueError",
+                       "message": "ran past 5 s" if status == "timeout" else "boom on purpose", "traceback": ""}
+                failures.append({"scene_id": sid, "status": status, **{k: err[k] for k in ("type", "message")}})
+            per_scene[sid] = rec
+            mdir.mkdir(parents=True, exist_ok=True)
+            (mdir / f"{sid}.json").write_text(json.dumps({"schema_version": 1, "kind": "panoscan.result",
+                                                          "scene_id": sid, **rec, "error": err}))
+        summary = {"schema_version": 1, "kind": "panoscan.summary", "dataset": "fix", "split": "test",
+                   "label": name, "alignment": "none",
+                   "method": {"name": name, "version": "1", "config": {}, "uses_gt_poses": gt_poses,
+                              "requires": []},
+                   "metric_specs": SPECS, "scenes": SCENES, "per_scene": per_scene, "failures": failures,
+                   "provenance": {"git_hash": "abc123", "panoscan_version": "0.1.0", "created": "2026-01-01",
+                                  "machine": {"node": "test"}}}
+        (mdir / "summary.json").write_text(json.dumps(summary))
+    return root
+
+
+@pytest.fixture
+def results(tmp_path):
+    return write_fixture(tmp_path / "results")
+
+
+def _md_row(md: str, method: str, table_title: str) -> list[str]:
+    section = md.split(table_title, 1)[1].split("###", 1)[0]
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells and cells[0].replace("*", "").replace(" †", "") == method:
+            return cells
+    raise AssertionError(f"no row {method} in {table_title}")
+
+
+def test_markdown_means_best_marks_and_failures(results):
+    runs = load_runs([results])
+    assert [r.label for r in runs] == ["alpha", "beta", "gamma_c"]
+    md = render(runs, "md")
+    title = "Full-reference metrics"
+    head = [c.strip() for c in md.split(title, 1)[1].splitlines()[2].strip("|").split("|")]
+    assert head[:3] == ["method", "UP [dB] ↑", "DOWN ↓"]
+    a, b, g = (_md_row(md, m, title) for m in ("alpha", "beta", "gamma_c"))
+    assert a[0] == "alpha †" and b[0] == "beta"  # GT-pose methods carry the dagger
+    m, s = _expected("alpha", "up")
+    assert a[1] == f"{m:.2f} ± {s:.2f}" == "22.00 ± 1.63"
+    m, s = _expected("beta", "up")
+    assert b[1] == f"**{m:.2f} ± {s:.2f}**"  # highest "up" is best
+    m, s = _expected("gamma_c", "down")
+    assert g[2] == f"**{m:.3f} ± {s:.3f}**"  # lowest "down" is best
+    assert "**" not in a[1] + a[2] and "**" not in b[2] and "**" not in g[1]
+    # counts: ok/total, failed, timed out
+    assert b[3:] == ["2/3", "0", "1"] and g[3:] == ["2/3", "1", "0"] and a[3:] == ["3/3", "0", "0"]
+    assert "gamma_c / s3: error (ValueError: boom on purpose)" in md
+    assert "beta / s2: timeout (Timeout: ran past 5 s)" in md
+    # reference-free table exists (some values); trajectory table does not (no values)
+    assert "Reference-free metrics" in md and "Trajectory metrics" not in md
+    rf = _md_row(md, "beta", "Reference-free metrics")
+    assert rf[1] == "**0.300 ± 0.100**"
+    assert _md_row(md, "alpha", "Reference-free metrics")[1] == "–"
+
+
+def test_timing_table(results):
+    tables = {t.key: t for t in build_tables(load_runs([results]))}
+    t = tables["timing"]
+    head = [c.text for c in t.columns]
+    assert head == ["method", "setup", "map", "solve", "event I/O", "end-to-end", "peak memory", "scenes ok"]
+    rows = {r[0].text: r for r in t.rows}
+    e2e = head.index("end-to-end")
+    assert rows["beta"][e2e].value == pytest.approx(0.6) and rows["beta"][e2e].best
+    assert not rows["alpha"][e2e].best and rows["alpha"][e2e].value == pytest.approx(2.0)
+    assert rows["beta"][head.index("solve")].value is None
+    assert rows["gamma_c"][head.index("peak memory")].value == 950.0
+    assert rows["beta"][head.index("peak memory")].best
+
+
+def test_csv_outputs_parse(results):
+    runs = load_runs([results])
+    rows = list(csv.DictReader(io.StringIO(per_scene_csv(runs))))
+    assert len(rows) == 9
+    g3 = next(r for r in rows if r["method"] == "gamma_c" and r["scene_id"] == "s3")
+    assert g3["status"] == "error" and g3["error_type"] == "ValueError" and g3["up"] == ""
+    a2 = next(r for r in rows if r["method"] == "alpha" and r["scene_id"] == "s2")
+    assert float(a2["up"]) == 22.0 and float(a2["down"]) == 0.2 and a2["gt_poses"] == "1"
+    full = next(t for t in build_tables(runs) if t.key == "full_reference")
+    trows = list(csv.DictReader(io.StringIO(to_csv(full))))
+    beta = next(r for r in trows if r["method"] == "beta")
+    assert float(beta["UP [dB]"]) == pytest.approx(26.0) and float(beta["UP [dB] std"]) == pytest.approx(1.0)
+    assert beta["best"] == "UP" and next(r for r in trows if r["method"] == "gamma_c")["best"] == "DOWN"
+
+
+def test_latex_structure(results):
+    tex = to_latex(build_tables(load_runs([results])))
+    assert tex.count(r"\begin{table}") == tex.count(r"\end{table}") == 3
+    assert tex.count(r"\begin{tabular}") == tex.count(r"\end{tabular}") == 3
+    for block in tex.split(r"\begin{tabular}")[1:]:
+        spec = re.match(r"\{([lr]+)\}", block).group(1)
+        body = block.split(r"\end{tabular}")[0]
+        assert body.count(r"\toprule") == body.count(r"\midrule") == body.count(r"\bottomrule") == 1
+        rows = [ln for ln in body.splitlines() if ln.rstrip().endswith(r"\\")]
+        assert len(rows) == 4  # header + 3 methods
+        for ln in rows:
+            assert len(re.findall(r"(?<!\\)&", ln)) == len(spec) - 1, ln
+    assert r"gamma\_c" in tex and "gamma_c" not in tex.replace(r"gamma\_c", "")
+    assert r"alpha$^\dagger$" in tex and r"\textbf{26.00 $\pm$ 1.00}" in tex
+    assert r"$\uparrow$" in tex and r"$\downarrow$" in tex
+    assert tex.count("{") == tex.count("}")
+
+
+def test_loading_errors(results, tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(PanoScanError, match="no summary.json"):
+        load_runs([tmp_path / "empty"])
+    s = results / "fix" / "beta" / "summary.json"
+    data = json.loads(s.read_text())
+    data["schema_version"] = 99
+    s.write_text(json.dumps(data))
+    with pytest.raises(PanoScanError, match="schema version 99"):
+        load_runs([results])
+    other = tmp_path / "copy"
+    shutil.copytree(results / "fix" / "alpha", other / "fix" / "alpha")
+    with pytest.raises(PanoScanError, match="two runs of 'alpha'"):
+        load_runs([results / "fix" / "alpha", other])
+
+
+def test_cli_leaderboard(results, tmp_path, capsys):
+    assert main(["leaderboard", str(results)]) == 0
+    out = capsys.readouterr().out
+    assert "| alpha † |" in out and "Run time and memory" in out
+    assert main(["leaderboard", str(results), "--format", "latex", "--out", str(tmp_path / "t.tex")]) == 0
+    assert (tmp_path / "t.tex").read_text().startswith("% PanoScan leaderboard")
+    capsys.readouterr()
+    assert main(["leaderboard", str(tmp_path / "nothing")]) == 1
+
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--disable-dev-shm-usage"]
+
+
+def _chromium() -> str:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    pytest.fail("chromium is not installed: the leaderboard page test needs it. Install it with "
+                "`sudo apt-get install -y chromium` (or run `bash scripts/system-deps.sh` as root)")
+
+
+def test_html_page_in_headless_chromium(results, tmp_path):
+    runs = load_runs([results])
+    page = render_html(runs, scenes=["s1", "s3"])
+    out = tmp_path / "lb.html"
+    out.write_text(page, encoding="utf-8")
+    assert "http://" not in page and "https://" not in page  # self-contained
+    full = next(t for t in build_tables(runs) if t.key == "full_reference")
+    tid = table_id(full)
+    proc = subprocess.run([_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom",
+                           f"{out.as_uri()}#sort={tid}:1:asc"], capture_output=True, text=True, timeout=120)
+    dom = proc.stdout
+    assert proc.returncode == 0 and "<table" in dom, proc.stderr[-2000:]
+    assert 'data-ready="1"' in dom  # the script ran
+    m = re.search(rf'<table[^>]*id="{tid}"[^>]*>(.*?)</table>', dom, re.S)
+    assert m and 'data-sorted="1:asc"' in m.group(0)
+    order = re.findall(r"<tr><td>([a-z_]+)", m.group(1))
+    assert order == sorted(METHODS, key=lambda k: _expected(k, "up")[0])  # ascending by UP
+    assert order != list(METHODS)  # the sort changed the written order
+    # grid: 2 scenes x (GT, events, 3 methods; gamma_c has no s3) x (full + crop) data-URI images
+    imgs = re.findall(r'<img[^>]+src="data:image/png;base64,[A-Za-z0-9+/=]+"', dom)
+    assert len(imgs) == 2 * 2 * 5 - 2
+    assert "not available" in dom
+    # a screenshot renders (non-blank)
+    shot = tmp_path / "shot.png"
+    proc = subprocess.run([_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile2'}",
+                           f"--screenshot={shot}", "--window-size=1200,900", out.as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    assert shot.is_file(), proc.stderr[-2000:]
+    from benchmark.images import read_png
+
+    img = read_png(shot)
+    assert img.std() > 5
+
+
+def test_crop_box_is_drawn_and_enlarged():
+    from leaderboard.html import _boxed, choose_crop
+
+    img = np.full((32, 64), 128, np.uint8)
+    img[10:18, 40:48] = np.where(np.indices((8, 8)).sum(0) % 2, 28, 228)  # the only texture, same mean
+    i, j, h, w = choose_crop(img / 255.0)
+    assert (i, j, h, w) == (10, 40, 8, 8)
+    img[20:28, 4:12] = np.where(np.indices((8, 8)).sum(0) % 2, 108, 148)  # weaker texture, left half
+    valid = np.ones(img.shape, bool)
+    valid[:, 32:] = False  # the strong texture lies outside the scanned region: not chosen
+    assert choose_crop(img / 255.0, valid) == (20, 4, 8, 8)
+    full, zoom = _boxed(img, (i, j, h, w))
+    assert full.shape == (32, 64, 3) and tuple(full[max(i - 1, 0), j + 2]) == (230, 30, 30)
+    assert zoom.shape == (256, 256)
+
+
+def test_markdown_and_latex_for_no_runs():
+    with pytest.raises(PanoScanError):
+        render([], "md")
+    assert to_markdown([]) == "\n"
