@@ -1,0 +1,192 @@
+"""Generate a PanoScan dataset: panoramas -> rotation scans -> rendered views -> events -> scene files.
+
+Presets: ``paper`` (4370 scenes, test 50, val 10 %, dvxplorer, mixed scans at 10-30 deg/s, threshold
+diversity, procedural worlds, GT 512 x 1024), ``quick`` (a few scenes in minutes: ``make demo``) and ``tiny``
+(seconds, for tests). Options given on the command line replace the preset's values. Rerunning the same
+command resumes: complete scenes are kept, partial ones redone. Exit code 1 when any scene failed.
+
+Examples:
+  panoscan generate --out data/panoscan --preset paper --workers 2
+  panoscan generate --out data/quick --preset quick --source folder:~/panoramas --scan yaw-pitch-rows
+  panoscan generate --out data/big --scheduler tcp://10.0.0.5:8786
+  panoscan generate --out data/panoscan --preset paper --dry-run
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+import time
+
+from panoscan.commands._out import emit, say, table
+
+NAME = "generate"
+HELP = "generate a PanoScan dataset (resumable, deterministic, parallel, Dask)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``panoscan generate``."""
+    p.add_argument("--out", required=True, help="dataset folder (created; resumed when it exists)")
+    p.add_argument("--preset", default="paper", help="paper | quick | tiny (default paper)")
+    p.add_argument("--n", type=int, help="number of scenes")
+    p.add_argument("--source", help="procedural | synthetic | folder:PATH")
+    p.add_argument("--source-arg", action="append", metavar="KEY=VALUE", default=[],
+                   help="scene-source config override (repeatable), e.g. height=1024")
+    p.add_argument("--sensor", help="camera preset (dvxplorer, davis346, davis240, gen4, dvs128) or pinhole:WxH:FOV")
+    p.add_argument("--scan", help="yaw-sweep | yaw-pitch-rows | handheld | mixed")
+    p.add_argument("--scan-arg", action="append", metavar="KEY=VALUE", default=[],
+                   help="scan preset override (repeatable), e.g. duration_s=5")
+    p.add_argument("--renderer", help="remap | mitsuba")
+    p.add_argument("--renderer-arg", action="append", metavar="KEY=VALUE", default=[])
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--sim-preset", help="one simulator preset for every scene (ideal, clean, noisy, ...)")
+    g.add_argument("--threshold-diversity", choices=("on", "off"),
+                   help="draw thresholds/noise per scene (on) or use the clean preset (off)")
+    p.add_argument("--sim-arg", action="append", metavar="KEY=VALUE", default=[],
+                   help="simulator config override applied to every scene (repeatable)")
+    p.add_argument("--test", type=int, dest="n_test", help="number of test scenes")
+    p.add_argument("--val", type=float, dest="val_fraction", help="validation fraction of the other scenes")
+    p.add_argument("--seed", type=int, help="global seed")
+    p.add_argument("--gt-height", type=int, help="ground-truth panorama height (width = 2 x height)")
+    p.add_argument("--frames", action="store_true", help="also store the rendered frames in each scene file")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes")
+    p.add_argument("--scheduler", help="Dask scheduler address, or local:K for a LocalCluster of K workers")
+    p.add_argument("--dry-run", action="store_true",
+                   help="calibrate on one small scene and print the estimated time and disk size")
+    p.add_argument("--profile", action="store_true", help="print the per-stage cost per scene at the end")
+
+
+def _config(args: argparse.Namespace):  # noqa: ANN202 - returns GenerateConfig (lazy import)
+    from panoscan.config import parse_overrides
+    from panoscan.generate import preset_config
+
+    over = {}
+    for key in ("n", "source", "sensor", "scan", "renderer", "n_test", "val_fraction", "seed", "gt_height",
+                "sim_preset"):
+        val = getattr(args, key, None)
+        if val is not None:
+            over[key] = val
+    if args.threshold_diversity is not None:
+        over["threshold_diversity"] = args.threshold_diversity == "on"
+    if args.frames:
+        over["store_frames"] = True
+    base = preset_config(args.preset)
+    if "source" in over and over["source"] != base.source:
+        base = dataclasses.replace(base, source_config={})  # the preset's source options belong to its source
+    for flag, key in (("source_arg", "source_config"), ("scan_arg", "scan_overrides"),
+                      ("renderer_arg", "renderer_config"), ("sim_arg", "sim_overrides")):
+        extra = {k: _parse_value(v) for k, v in parse_overrides(getattr(args, flag)).items()}
+        if extra:
+            over[key] = {**getattr(base, key), **extra}
+    if "source" in over and "source_config" not in over:
+        over["source_config"] = base.source_config
+    return preset_config(args.preset, **over)
+
+
+def _parse_value(text: str):  # noqa: ANN202
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        if "," in text:
+            return [_parse_value(t) for t in text.split(",")]
+        return text
+
+
+def run(args: argparse.Namespace) -> int:
+    """Generate, resume, or estimate a dataset."""
+    from panoscan.execution import Executor
+    from panoscan.generate import generate
+
+    cfg = _config(args)
+    executor = Executor(workers=args.workers, scheduler=args.scheduler)
+    command = "panoscan " + " ".join(getattr(args, "argv", []) or [])
+    if args.dry_run:
+        return _dry_run(args, cfg, executor)
+    say(args, f"generating {cfg.n} scenes into {args.out} (preset {args.preset}, source {cfg.source}, "
+              f"sensor {cfg.sensor}, scan {cfg.scan}, renderer {cfg.renderer})")
+    report = generate(cfg, args.out, executor=executor, progress=not (args.quiet or args.json), command=command)
+    recs = [r for r in report.manifest["scenes"].values() if r.get("scene_id") in set(report.done)]
+    data = {"out": str(report.out_dir), "done": len(report.done), "skipped": len(report.skipped),
+            "failed": report.failed, "seconds": report.seconds, "counts": report.manifest["counts"]}
+    if args.profile:
+        data["profile"] = _profile(recs)
+    lines = [f"done {len(report.done)}, kept {len(report.skipped)} complete, failed {len(report.failed)} "
+             f"in {report.seconds:.1f} s; splits {report.manifest['counts']}",
+             f"dataset: {report.out_dir} (manifest.json, DATASET.md, splits/, scenes/)"]
+    for sid, err in sorted(report.failed.items()):
+        lines.append(f"FAILED {sid}: {err}")
+    if args.profile and recs:
+        lines.append(_profile_table(recs))
+    emit(args, data, "\n".join(lines))
+    return 0 if report.ok else 1
+
+
+def _profile(recs: list[dict]) -> dict:
+    stages: dict[str, list[float]] = {}
+    for r in recs:
+        for k, v in (r.get("timings") or {}).items():
+            stages.setdefault(k, []).append(float(v))
+    return {k: sum(v) / len(v) for k, v in stages.items()}
+
+
+def _profile_table(recs: list[dict]) -> str:
+    prof = _profile(recs)
+    total = sum(prof.values()) or 1.0
+    rows = [[k, f"{v:.3f}", f"{100 * v / total:.1f} %"] for k, v in sorted(prof.items(), key=lambda kv: -kv[1])]
+    rows.append(["total", f"{total:.3f}", "100 %"])
+    ev = sum(r.get("events", 0) for r in recs) / max(len(recs), 1)
+    fr = sum(r.get("frames", 0) for r in recs) / max(len(recs), 1)
+    by = sum(r.get("bytes", 0) for r in recs) / max(len(recs), 1)
+    head = (f"per-stage cost, mean over {len(recs)} scene(s): {fr:.0f} frames, {ev / 1e6:.2f} M events, "
+            f"{by / 1e6:.1f} MB ({by / max(ev, 1):.2f} B/event)")
+    return head + "\n" + table(rows, ["stage", "seconds/scene", "share"])
+
+
+def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
+    import numpy as np
+
+    from panoscan.generate import iter_expected_frames, make_scene
+
+    with tempfile.TemporaryDirectory(prefix="panoscan-dryrun-") as tmp:
+        full = next(iter_expected_frames(cfg, [0]))
+        n_a = max(2, min(full, 240))
+        n_b = max(1, n_a // 2)
+        t0 = time.perf_counter()
+        rec_b = make_scene(cfg, 0, tmp, max_frames=n_b)
+        rec_a = make_scene(cfg, 0, tmp, max_frames=n_a)
+        calib_s = time.perf_counter() - t0
+    per_frame_keys = ("render", "simulate", "write")
+
+    def frame_cost(rec: dict) -> float:
+        return sum(rec["timings"].get(k, 0.0) for k in per_frame_keys)
+
+    df = max(rec_a["frames"] - rec_b["frames"], 1)
+    s_frame = max((frame_cost(rec_a) - frame_cost(rec_b)) / df, frame_cost(rec_a) / rec_a["frames"] * 0.5)
+    s_fixed = sum(v for k, v in rec_a["timings"].items() if k not in per_frame_keys and k != "setup")
+    b_frame = max((rec_a["bytes"] - rec_b["bytes"]) / df, 0.0)
+    b_fixed = max(rec_a["bytes"] - b_frame * rec_a["frames"], 0.0)
+    sample = sorted(set(np.linspace(0, cfg.n - 1, num=min(cfg.n, 64)).astype(int).tolist()))
+    frames = np.array(list(iter_expected_frames(cfg, sample)), dtype=float)
+    mean_frames = float(frames.mean())
+    per_scene_s = s_fixed + s_frame * mean_frames
+    per_scene_b = b_fixed + b_frame * mean_frames
+    k = executor.parallelism
+    total_s = per_scene_s * cfg.n / k
+    data = {
+        "n": cfg.n, "parallel_tasks": k, "calibration_seconds": calib_s,
+        "frames_per_scene_mean": mean_frames, "seconds_per_frame": s_frame, "fixed_seconds_per_scene": s_fixed,
+        "seconds_per_scene": per_scene_s, "bytes_per_scene": per_scene_b,
+        "estimated_seconds": total_s, "estimated_bytes": per_scene_b * cfg.n,
+        "calibration_stages": rec_a["timings"],
+    }
+    text = "\n".join([
+        f"calibrated on scene 0 ({rec_b['frames']} and {rec_a['frames']} of its {full} frames) in {calib_s:.1f} s",
+        f"per scene: {mean_frames:.0f} frames x {s_frame * 1e3:.2f} ms + {s_fixed:.2f} s fixed = "
+        f"{per_scene_s:.1f} s of one process, {per_scene_b / 1e6:.1f} MB",
+        f"estimate for {cfg.n} scenes on {k} parallel task(s): {total_s / 3600:.2f} h, "
+        f"{per_scene_b * cfg.n / 1e9:.2f} GB (assumes the tasks scale linearly with cores)",
+    ])
+    emit(args, data, text)
+    return 0

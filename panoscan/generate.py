@@ -1,0 +1,537 @@
+"""``panoscan generate``: scene -> scan -> frames -> events -> scene file, for a whole dataset.
+
+Every scene is a pure function of the dataset config and its index: its seeds come from
+``SeedSequence(seed, spawn_key=(index,))``, so scene k is reproducible alone and the same on one worker,
+a pool or a Dask cluster. Scene files are written under a temporary name and renamed when complete; the
+manifest lists completed scenes with their checksums, so rerunning the same command resumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from panoscan.config import apply_overrides, to_dict
+from panoscan.errors import PanoScanError, unknown_name
+from panoscan.provenance import provenance
+
+__all__ = [
+    "MANIFEST_SCHEMA_VERSION", "SPLITS", "GenerateConfig", "PRESETS", "preset_config", "scene_id",
+    "scene_split", "scene_seeds", "resolve_sensor", "make_scene", "generate", "GenerateReport",
+    "load_manifest", "config_hash",
+]
+
+MANIFEST_SCHEMA_VERSION = 1
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Everything that decides a dataset's content (how it is scheduled is not part of it).
+
+    Attributes:
+        n: number of scenes.
+        n_test: scenes 0 .. n_test-1 form the test split (scenes are i.i.d., so the first ones are a fair
+            sample, and adding scenes later never moves a test scene).
+        val_fraction: probability that a non-test scene is drawn into val (a seeded per-scene coin, so a
+            scene's split never depends on n).
+        seed: the global seed.
+        source: scene source spec: a registry name (``procedural``, ``synthetic``) or ``folder:PATH``.
+        source_config: keyword overrides for the source's config.
+        sensor: a camera preset name (``dvxplorer``, ``davis346``, ...) or ``pinhole:WxH:HFOV_DEG``.
+        scan: trajectory preset (``yaw-sweep``, ``yaw-pitch-rows``, ``handheld``, ``mixed``).
+        scan_overrides: overrides of the scan preset's config fields (e.g. ``{"duration_s": 1.0}``).
+        renderer: renderer name (``remap`` or ``mitsuba``).
+        renderer_config: keyword overrides for the renderer.
+        sim_preset: a simulator preset; None draws per-scene parameters (threshold diversity) when
+            ``threshold_diversity`` is on, else uses ``clean``.
+        threshold_diversity: draw contrast thresholds, noise and filter parameters per scene.
+        sim_overrides: fixed overrides applied after the preset or the draw.
+        gt_height: ground-truth panorama height (W = 2H).
+        max_px: the largest image motion of any sensor pixel between two rendered frames.
+        min_rate_hz: the lowest render rate, whatever the motion.
+        trajectory_rate_hz: sampling rate of the stored trajectory.
+        dn_white: the simulator's intensity (DN) of the panorama's white level: linear luminance is scaled
+            by ``dn_white / y_white`` before the simulator (v2e's 0-255 DN convention).
+        chunk_frames: frames rendered per batch (memory is O(chunk_frames x sensor)).
+        store_frames: also store the rendered frames (``/frames``) for debugging and E2VID training.
+    """
+
+    n: int = 4370
+    n_test: int = 50
+    val_fraction: float = 0.1
+    seed: int = 0
+    source: str = "procedural"
+    source_config: dict[str, Any] = field(default_factory=dict)
+    sensor: str = "dvxplorer"
+    scan: str = "mixed"
+    scan_overrides: dict[str, Any] = field(default_factory=dict)
+    renderer: str = "remap"
+    renderer_config: dict[str, Any] = field(default_factory=dict)
+    sim_preset: str | None = None
+    threshold_diversity: bool = True
+    sim_overrides: dict[str, Any] = field(default_factory=dict)
+    gt_height: int = 512
+    max_px: float = 0.5
+    min_rate_hz: float = 100.0
+    trajectory_rate_hz: float = 1000.0
+    dn_white: float = 255.0
+    chunk_frames: int = 32
+    store_frames: bool = False
+
+    def __post_init__(self) -> None:
+        if int(self.n) < 1:
+            raise PanoScanError(f"--n must be >= 1, got {self.n}")
+        if not 0 <= int(self.n_test) <= int(self.n):
+            raise PanoScanError(f"--test must be in [0, n={self.n}], got {self.n_test}")
+        if not 0.0 <= float(self.val_fraction) < 1.0:
+            raise PanoScanError(f"--val must be a fraction in [0, 1), got {self.val_fraction}")
+        if int(self.gt_height) < 8:
+            raise PanoScanError(f"gt_height must be >= 8, got {self.gt_height}")
+        if not float(self.max_px) > 0:
+            raise PanoScanError(f"max_px must be > 0, got {self.max_px}")
+        if int(self.chunk_frames) < 1:
+            raise PanoScanError(f"chunk_frames must be >= 1, got {self.chunk_frames}")
+        if float(self.dn_white) <= 0:
+            raise PanoScanError(f"dn_white must be > 0, got {self.dn_white}")
+
+
+#: Named configurations. ``paper`` is PanoScan as the E2Pano paper describes it; ``quick`` is what
+#: ``make demo`` runs (a few minutes); ``tiny`` runs in seconds for tests.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "quick": {
+        "n": 6, "n_test": 2, "val_fraction": 0.25, "sensor": "davis240", "scan": "yaw-sweep",
+        "scan_overrides": {"speed_dps": [25.0, 30.0]}, "source_config": {"height": 512},
+        "gt_height": 256,
+    },
+    "tiny": {
+        "n": 4, "n_test": 1, "val_fraction": 0.34, "source": "synthetic", "source_config": {"height": 128},
+        "sensor": "pinhole:64x48:60", "scan": "yaw-sweep",
+        "scan_overrides": {"duration_s": 1.0, "speed_dps": [20.0, 30.0]}, "gt_height": 64,
+        "min_rate_hz": 200.0,
+    },
+}
+
+
+def preset_config(name: str, **overrides: Any) -> GenerateConfig:
+    """The config of a named preset with some fields replaced."""
+    if name not in PRESETS:
+        raise unknown_name("generate preset", name, list(PRESETS))
+    base = dataclasses.replace(GenerateConfig(), **PRESETS[name])
+    return dataclasses.replace(base, **overrides) if overrides else base
+
+
+def config_hash(cfg: GenerateConfig) -> str:
+    """A digest of everything that decides scene content (``n`` excluded: adding scenes keeps the others)."""
+    d = to_dict(cfg)
+    d.pop("n")
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def scene_id(index: int) -> str:
+    """The id (and file stem) of scene ``index``."""
+    return f"scene_{int(index):06d}"
+
+
+def scene_seeds(seed: int, index: int) -> dict[str, Any]:
+    """Independent seeds of one scene's random stages, from ``SeedSequence(seed, spawn_key=(index,))``."""
+    ss = np.random.SeedSequence(int(seed), spawn_key=(int(index),))
+    src, scan, sim_params, sim, split = ss.spawn(5)
+    return {
+        "source": int(src.generate_state(1, np.uint32)[0]),
+        "scan": np.random.default_rng(scan),
+        "sim_params": np.random.default_rng(sim_params),
+        "simulator": int(sim.generate_state(1, np.uint32)[0]),
+        "split_u": float(np.random.default_rng(split).random()),
+        "entropy": int(seed),
+    }
+
+
+def scene_split(cfg: GenerateConfig, index: int) -> str:
+    """The split of scene ``index``: test for the first ``n_test``, else a seeded coin for val."""
+    if index < cfg.n_test:
+        return "test"
+    return "val" if scene_seeds(cfg.seed, index)["split_u"] < cfg.val_fraction else "train"
+
+
+def resolve_sensor(spec: str) -> Any:
+    """A :class:`panoscan.geometry.Camera` from a preset name or ``pinhole:WxH:HFOV_DEG``."""
+    from panoscan.geometry import Camera
+
+    if spec.startswith("pinhole:"):
+        try:
+            _, size, fov = spec.split(":")
+            w, h = (int(v) for v in size.lower().split("x"))
+            return Camera.pinhole(w, h, float(fov))
+        except ValueError:
+            raise PanoScanError(f"sensor {spec!r}: expected pinhole:WxH:HFOV_DEG, e.g. pinhole:64x48:60") from None
+    return Camera.preset(spec)
+
+
+def open_scene_source(spec: str, config: dict[str, Any] | None = None) -> Any:
+    """A scene source from ``name`` or ``name:ARG`` (e.g. ``folder:/data/panos``) through the registry."""
+    from panoscan import registry
+
+    name, sep, arg = spec.partition(":")
+    cls = registry.get("scenes", name)
+    config = dict(config or {})
+    return cls(arg, **config) if sep else cls(**config)
+
+
+def simulator_config(cfg: GenerateConfig, rng: np.random.Generator) -> Any:
+    """The simulator parameters of one scene: a preset, or a per-scene draw (threshold diversity)."""
+    from simulator import SimulatorConfig
+
+    if cfg.sim_preset is not None:
+        sim_cfg = SimulatorConfig.preset(cfg.sim_preset)
+    elif cfg.threshold_diversity:
+        sim_cfg = SimulatorConfig.randomized(rng)
+    else:
+        sim_cfg = SimulatorConfig.preset("clean")
+    return apply_overrides(sim_cfg, dict(cfg.sim_overrides)) if cfg.sim_overrides else sim_cfg
+
+
+# --- per-process caches (a worker makes many scenes with one source and one renderer) -----------------
+_CACHE: dict[str, Any] = {}
+
+
+def _cached(key: str, make: Callable[[], Any]) -> Any:
+    if key not in _CACHE:
+        _CACHE[key] = make()
+    return _CACHE[key]
+
+
+class _Stages:
+    """Wall-clock seconds per named stage."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def add(self, name: str, t0: float) -> float:
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - t0
+        return now
+
+
+def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str], *,
+               max_frames: int | None = None) -> dict[str, Any]:
+    """Generate scene ``index`` into ``out_dir/scenes/<id>.h5``; return its manifest record.
+
+    ``max_frames`` stops after that many frames (used by ``--dry-run`` to calibrate); such a scene is
+    not a dataset scene. Memory is bounded by one chunk of frames and one panorama, whatever the scan length.
+    """
+    from panoscan.format import SceneWriter, file_sha256
+    from panoscan.geometry import coverage_mask
+    from panoscan.trajectories import sample_scan
+    from renderers import create as create_renderer
+    from renderers.gt import gt_luma
+    from renderers.sampling import plan_render_times
+    from simulator import EventSimulator
+
+    stages = _Stages()
+    t0 = time.perf_counter()
+    sid = scene_id(index)
+    seeds = scene_seeds(cfg.seed, index)
+    split = scene_split(cfg, index)
+    source = _cached(f"source:{cfg.source}:{json.dumps(cfg.source_config, sort_keys=True)}",
+                     lambda: open_scene_source(cfg.source, cfg.source_config))
+    renderer = _cached(f"renderer:{cfg.renderer}:{json.dumps(cfg.renderer_config, sort_keys=True)}",
+                       lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
+    camera = resolve_sensor(cfg.sensor)
+    t0 = stages.add("setup", t0)
+
+    n_src = len(source)
+    key = (cfg.source, json.dumps(cfg.source_config, sort_keys=True), index, seeds["source"])
+    if _CACHE.get("last_pano_key") != key:  # one slot: a dry run renders its panorama once
+        _CACHE["last_pano"] = source.panorama(index % n_src if n_src else index, seeds["source"])
+        _CACHE["last_pano_key"] = key
+    pano = _CACHE["last_pano"]
+    lum = np.asarray(pano.luminance, dtype=np.float32)
+    if lum.ndim != 2 or lum.shape[1] != 2 * lum.shape[0]:
+        raise PanoScanError(f"scene source {cfg.source!r} returned a panorama of shape {lum.shape}, not H x 2H")
+    scaled = (lum * np.float32(cfg.dn_white / float(pano.y_white))).astype(np.float32)
+    t0 = stages.add("source", t0)
+
+    traj = sample_scan(cfg.scan, seeds["scan"], rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
+    times = plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)
+    if max_frames is not None:
+        times = times[: int(max_frames)]
+    sim_cfg = simulator_config(cfg, seeds["sim_params"])
+    sim = EventSimulator(camera.width, camera.height, sim_cfg, seed=seeds["simulator"])
+    t0 = stages.add("scan", t0)
+
+    final = Path(out_dir) / "scenes" / f"{sid}.h5"
+    final.parent.mkdir(parents=True, exist_ok=True)
+    n_events = 0
+    n_pos = 0
+    with SceneWriter(final, width=camera.width, height=camera.height) as writer:
+        writer.write_calibration(camera)
+        for start in range(0, len(times), int(cfg.chunk_frames)):
+            t_chunk = times[start:start + int(cfg.chunk_frames)]
+            frames = renderer.render(scaled, camera, traj.rotations(t_chunk))
+            t0 = stages.add("render", t0)
+            for frame, t in zip(frames, t_chunk):
+                ev = sim.feed(frame, int(t))
+                t0 = stages.add("simulate", t0)
+                if len(ev):
+                    writer.write_events(ev)
+                    n_events += len(ev)
+                    n_pos += int(np.count_nonzero(ev["p"] > 0))
+                    t0 = stages.add("write", t0)
+            if cfg.store_frames:
+                writer.append_frames((frames / np.float32(cfg.dn_white)).astype(np.float32), t_chunk)
+                t0 = stages.add("write", t0)
+        writer.write_trajectory(traj.t_us, traj.q)
+        H = int(cfg.gt_height)
+        luma = gt_luma(lum, H, 2 * H, y_white=float(pano.y_white))
+        mask = coverage_mask(camera, traj.rotations(times), H, 2 * H)
+        writer.write_gt(luma, mask, y_white=float(pano.y_white))
+        t0 = stages.add("gt", t0)
+        writer.set_attrs(
+            scene_id=sid, split=split, seed=int(cfg.seed), scene_index=int(index),
+            source={"kind": cfg.source.partition(":")[0], "id": pano.id, "sha256": pano.sha256,
+                    "meta": pano.meta},
+            sensor=cfg.sensor, scan={"preset": traj.preset, "params": traj.params},
+            simulator=to_dict(sim_cfg), simulator_seed=seeds["simulator"],
+            renderer={"name": cfg.renderer, "config": cfg.renderer_config},
+            dn_white=float(cfg.dn_white), y_white=float(pano.y_white), frames_rendered=int(len(times)),
+            config_hash=config_hash(cfg), generate_config=to_dict(cfg),
+        )
+    t0 = stages.add("write", t0)
+    sha = file_sha256(final)
+    stages.add("checksum", t0)
+    duration_us = int(traj.t_us[-1] - traj.t_us[0])
+    return {
+        "scene_id": sid, "index": int(index), "split": split, "status": "complete",
+        "file": f"scenes/{sid}.h5", "sha256": sha, "bytes": final.stat().st_size,
+        "events": n_events, "positive_fraction": n_pos / n_events if n_events else 0.0,
+        "duration_us": duration_us, "frames": int(len(times)),
+        "event_rate_hz": n_events / (duration_us * 1e-6) if duration_us else 0.0,
+        "panorama": pano.id, "scan": traj.preset,
+        "speed_dps": float(traj.max_speed_dps),
+        "pos_threshold": float(getattr(sim_cfg, "pos_threshold", float("nan"))),
+        "neg_threshold": float(getattr(sim_cfg, "neg_threshold", float("nan"))),
+        "timings": stages.seconds,
+    }
+
+
+def _task(payload: tuple[dict[str, Any], int, str]) -> dict[str, Any]:
+    """Worker entry point: never raises for a scene's own failure; returns a failure record instead."""
+    cfg_dict, index, out_dir = payload
+    cfg = GenerateConfig(**cfg_dict)
+    t0 = time.perf_counter()
+    try:
+        return make_scene(cfg, index, out_dir)
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - every failure is recorded, none stops the others
+        return {
+            "scene_id": scene_id(index), "index": int(index), "split": scene_split(cfg, index),
+            "status": "failed", "error": f"{type(exc).__name__}: {exc}",
+            "traceback": traceback.format_exc(limit=8)[-4000:], "seconds": time.perf_counter() - t0,
+        }
+
+
+# --- dataset level ------------------------------------------------------------------------------------
+def load_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The dataset's manifest.json, or None when there is none."""
+    path = Path(out_dir) / "manifest.json"
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise PanoScanError(f"{path}: not a readable manifest ({exc}); move it away to start anew") from None
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=False, default=str))
+    os.replace(tmp, path)
+
+
+def _adopt(path: Path, cfg: GenerateConfig, index: int, known: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A record for an existing complete scene file, or None when it must be redone."""
+    from panoscan.format import Scene, file_sha256
+
+    try:
+        sha = file_sha256(path)
+        if known and known.get("status") == "complete" and known.get("sha256") == sha:
+            return known
+        with Scene(path) as sc:  # renamed into place only when complete: check it is ours
+            attrs = sc.attrs
+            if attrs.get("config_hash") != config_hash(cfg) or int(attrs.get("scene_index", -1)) != index:
+                return None
+            n_events = int(sc.num_events)
+        return {"scene_id": scene_id(index), "index": index, "split": scene_split(cfg, index),
+                "status": "complete", "file": f"scenes/{path.name}", "sha256": sha,
+                "bytes": path.stat().st_size, "events": n_events, "adopted": True}
+    except Exception:  # noqa: BLE001 - an unreadable file is simply redone
+        return None
+
+
+@dataclass
+class GenerateReport:
+    """What a generate run did."""
+
+    out_dir: Path
+    done: list[str]
+    skipped: list[str]
+    failed: dict[str, str]
+    seconds: float
+    manifest: dict[str, Any]
+
+    @property
+    def ok(self) -> bool:
+        """True when every scene of the dataset is complete."""
+        return not self.failed
+
+
+def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: Any = None,
+             progress: bool = True, command: str | None = None,
+             on_record: Callable[[dict[str, Any]], None] | None = None) -> GenerateReport:
+    """Generate (or resume) the dataset described by ``cfg`` into ``out_dir``.
+
+    Complete scenes with valid checksums are kept; partial files are removed and redone; a scene that
+    fails is recorded in the manifest with its error, and the others go on.
+    """
+    from panoscan.execution import Executor, WorkerDied, run_tasks
+
+    executor = executor or Executor()
+    out = Path(out_dir)
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    (out / "splits").mkdir(exist_ok=True)
+    manifest = load_manifest(out)
+    chash = config_hash(cfg)
+    if manifest is not None and manifest.get("config_hash") != chash:
+        raise PanoScanError(
+            f"{out} holds a dataset made with another config (hash {manifest.get('config_hash')} != {chash}); "
+            "use the same options to resume, or a new --out")
+    records: dict[str, Any] = dict((manifest or {}).get("scenes", {}))
+    for partial in (out / "scenes").glob("*.partial*"):
+        partial.unlink()
+
+    todo, skipped = [], []
+    for index in range(int(cfg.n)):
+        sid = scene_id(index)
+        path = out / "scenes" / f"{sid}.h5"
+        if path.exists():
+            rec = _adopt(path, cfg, index, records.get(sid))
+            if rec is not None:
+                records[sid] = rec
+                skipped.append(sid)
+                continue
+            path.unlink()
+        todo.append(index)
+    for sid in [s for s in records if int(records[s].get("index", 0)) >= cfg.n]:
+        records.pop(sid)  # a smaller --n than before: those scenes are not part of this dataset
+
+    started = time.perf_counter()
+    created = (manifest or {}).get("created") or provenance()["created"]
+    history = list((manifest or {}).get("runs", []))
+    history.append({"command": command, "started": provenance()["created"], "todo": len(todo),
+                    "executor": {"workers": executor.workers, "scheduler": executor.scheduler}})
+
+    def snapshot() -> dict[str, Any]:
+        counts = {s: 0 for s in SPLITS}
+        for rec in records.values():
+            if rec.get("status") == "complete":
+                counts[rec["split"]] += 1
+        return {
+            "schema_version": MANIFEST_SCHEMA_VERSION, "kind": "panoscan-dataset", "config": to_dict(cfg),
+            "config_hash": chash, "seed": int(cfg.seed), "n": int(cfg.n), "counts": counts,
+            "failed": sorted(s for s, r in records.items() if r.get("status") != "complete"),
+            "created": created, "provenance": provenance(), "runs": history,
+            "scenes": dict(sorted(records.items())),
+        }
+
+    _write_splits(cfg, out)
+    _write_json_atomic(out / "manifest.json", snapshot())
+    done: list[str] = []
+    failed: dict[str, str] = {}
+    bar = _progress(len(todo), progress)
+    last_write = time.monotonic()
+    n_events = 0
+    payloads = [(to_dict(cfg), i, str(out)) for i in todo]
+    try:
+        for payload, rec in run_tasks(_task, payloads, executor):
+            index = payload[1]
+            if isinstance(rec, WorkerDied):
+                rec = {"scene_id": scene_id(index), "index": index, "split": scene_split(cfg, index),
+                       "status": "failed", "error": str(rec)}
+            records[rec["scene_id"]] = rec
+            if rec["status"] == "complete":
+                done.append(rec["scene_id"])
+                n_events += int(rec.get("events", 0))
+            else:
+                failed[rec["scene_id"]] = rec["error"]
+            if on_record is not None:
+                on_record(rec)
+            if bar is not None:
+                el = max(time.perf_counter() - started, 1e-9)
+                bar.set_postfix_str(f"{n_events / el / 1e6:.2f} Mev/s, {len(failed)} failed", refresh=False)
+                bar.update(1)
+            if time.monotonic() - last_write > 2.0:
+                _write_json_atomic(out / "manifest.json", snapshot())
+                last_write = time.monotonic()
+    finally:
+        if bar is not None:
+            bar.close()
+        history[-1]["finished"] = provenance()["created"]
+        history[-1]["seconds"] = time.perf_counter() - started
+        final = snapshot()
+        _write_json_atomic(out / "manifest.json", final)
+        for partial in (out / "scenes").glob("*.partial*"):
+            try:
+                partial.unlink()
+            except OSError:
+                pass
+    from panoscan.dataset_card import write_card
+
+    write_card(out, final, command=command)
+    return GenerateReport(out, done, skipped, failed, time.perf_counter() - started, final)
+
+
+def _write_splits(cfg: GenerateConfig, out: Path) -> None:
+    members: dict[str, list[str]] = {s: [] for s in SPLITS}
+    for index in range(int(cfg.n)):
+        members[scene_split(cfg, index)].append(scene_id(index))
+    for split, ids in members.items():
+        _atomic_text(out / "splits" / f"{split}.txt", "".join(f"{i}\n" for i in ids))
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _progress(total: int, enabled: bool) -> Any:
+    if not enabled or total == 0:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="scene", desc="generate", dynamic_ncols=True)
+
+
+def iter_expected_frames(cfg: GenerateConfig, indices: list[int]) -> Iterator[int]:
+    """The planned frame count of each scene (drawing its scan only; nothing is rendered)."""
+    from panoscan.trajectories import sample_scan
+    from renderers.sampling import plan_render_times
+
+    camera = resolve_sensor(cfg.sensor)
+    for index in indices:
+        traj = sample_scan(cfg.scan, scene_seeds(cfg.seed, index)["scan"], rate_hz=cfg.trajectory_rate_hz,
+                           **dict(cfg.scan_overrides))
+        yield int(len(plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)))

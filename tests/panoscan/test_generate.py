@@ -1,0 +1,203 @@
+"""End-to-end tests of `panoscan generate` on the tiny preset (synthetic panoramas, 64 x 48 sensor, 1 s scans)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from panoscan.cli import main
+from panoscan.execution import Executor
+from panoscan.generate import generate, preset_config, scene_id, scene_split
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _events(path: Path) -> dict[str, bytes]:
+    with h5py.File(path, "r") as f:
+        out = {k: f["events"][k][...].tobytes() for k in ("x", "y", "t", "p")}
+        out["luma"] = f["gt/luma"][...].tobytes()
+        out["mask"] = f["gt/mask"][...].tobytes()
+        out["q"] = f["trajectory/q"][...].tobytes()
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("tiny") / "ds"
+    rc = main(["generate", "--out", str(out), "--preset", "tiny", "--quiet"])
+    assert rc == 0
+    return out
+
+
+def test_tiny_generate_validates_and_has_the_layout(tiny_dataset, capsys):
+    out = tiny_dataset
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["schema_version"] == 1 and manifest["n"] == 4
+    assert set(manifest["scenes"]) == {scene_id(i) for i in range(4)}
+    assert all(r["status"] == "complete" and r["events"] > 100 for r in manifest["scenes"].values())
+    assert (out / "DATASET.md").read_text().count("| test |") == 1
+    assert main(["validate", str(out)]) == 0
+    for sid, rec in manifest["scenes"].items():
+        with h5py.File(out / rec["file"], "r") as f:
+            assert f.attrs["scene_id"] == sid
+            assert f.attrs["split"] == rec["split"]
+            assert f["gt/luma"].shape == (64, 128) and f["gt/mask"][...].any()
+    assert not list((out / "scenes").glob("*.partial*"))
+
+
+def test_split_membership_matches_split_files(tiny_dataset):
+    out = tiny_dataset
+    cfg = preset_config("tiny")
+    seen = []
+    for split in ("train", "val", "test"):
+        ids = (out / "splits" / f"{split}.txt").read_text().split()
+        seen += ids
+        for sid in ids:
+            with h5py.File(out / "scenes" / f"{sid}.h5", "r") as f:
+                assert f.attrs["split"] == split
+            assert scene_split(cfg, int(sid.split("_")[1])) == split
+    assert sorted(seen) == [scene_id(i) for i in range(4)]
+    assert (out / "splits" / "test.txt").read_text().split() == [scene_id(0)]
+
+
+def test_rerun_skips_complete_scenes(tiny_dataset, capsys):
+    before = {p.name: p.stat().st_mtime_ns for p in (tiny_dataset / "scenes").glob("*.h5")}
+    assert main(["generate", "--out", str(tiny_dataset), "--preset", "tiny", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["done"] == 0 and data["skipped"] == 4
+    after = {p.name: p.stat().st_mtime_ns for p in (tiny_dataset / "scenes").glob("*.h5")}
+    assert before == after
+
+
+def test_other_config_in_same_folder_is_refused(tiny_dataset, capsys):
+    assert main(["generate", "--out", str(tiny_dataset), "--preset", "tiny", "--seed", "99"]) == 1
+    assert "another config" in capsys.readouterr().err
+
+
+def test_corrupt_scene_is_redone(tmp_path):
+    cfg = preset_config("tiny", n=2)
+    generate(cfg, tmp_path, progress=False)
+    victim = tmp_path / "scenes" / f"{scene_id(1)}.h5"
+    good = _events(victim)
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])
+    report = generate(cfg, tmp_path, progress=False)
+    assert report.done == [scene_id(1)] and report.skipped == [scene_id(0)]
+    assert _events(victim) == good
+
+
+def test_determinism_across_runs_workers_and_dask(tmp_path):
+    cfg = preset_config("tiny", n=3)
+    runs = {
+        "a": Executor(workers=1),
+        "b": Executor(workers=1),
+        "pool": Executor(workers=2),
+        "dask": Executor(scheduler="local:2"),
+    }
+    data = {}
+    for name, ex in runs.items():
+        report = generate(cfg, tmp_path / name, executor=ex, progress=False)
+        assert not report.failed, (name, report.failed)
+        data[name] = {i: _events(tmp_path / name / "scenes" / f"{scene_id(i)}.h5") for i in range(3)}
+    for name in ("b", "pool", "dask"):
+        assert data[name] == data["a"], name
+    # different seeds give different events
+    other = preset_config("tiny", n=1, seed=1)
+    generate(other, tmp_path / "seed1", progress=False)
+    assert _events(tmp_path / "seed1" / "scenes" / f"{scene_id(0)}.h5")["t"] != data["a"][0]["t"]
+
+
+def test_a_failing_scene_is_recorded_and_the_others_go_on(tmp_path, capsys):
+    # a folder source with one good and one bad (3:1) panorama: scene 1 fails, scenes 0 and 2 complete
+    import cv2
+
+    src = tmp_path / "panos"
+    src.mkdir()
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(src / "a.png"), (rng.random((64, 128)) * 255).astype(np.uint8))
+    cv2.imwrite(str(src / "b.png"), (rng.random((64, 192)) * 255).astype(np.uint8))
+    out = tmp_path / "ds"
+    rc = main(["generate", "--out", str(out), "--preset", "tiny", "--n", "3", "--source", f"folder:{src}",
+               "--source-arg", "max_width=128", "--json"])
+    assert rc == 1
+    report = json.loads(capsys.readouterr().out)
+    assert list(report["failed"]) == [scene_id(1)]
+    assert "b.png" in report["failed"][scene_id(1)]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["scenes"][scene_id(1)]["status"] == "failed"
+    assert manifest["failed"] == [scene_id(1)]
+    assert (out / "scenes" / f"{scene_id(2)}.h5").exists()
+    assert not (out / "scenes" / f"{scene_id(1)}.h5").exists()
+
+
+def test_resume_after_kill(tmp_path):
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "panoscan", "generate", "--out", str(out), "--preset", "tiny", "--n", "8",
+           "--quiet"]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "scenes").glob("*.h5"))) < 2:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    completed_before = sorted(p.name for p in (out / "scenes").glob("*.h5"))
+    assert 2 <= len(completed_before) < 8, completed_before
+    rc = subprocess.run(cmd, env=env).returncode
+    assert rc == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert sorted(manifest["scenes"]) == [scene_id(i) for i in range(8)]
+    assert all(r["status"] == "complete" for r in manifest["scenes"].values())
+    assert sorted(p.name for p in (out / "scenes").iterdir()) == [f"{scene_id(i)}.h5" for i in range(8)]
+    assert main(["validate", str(out)]) == 0
+
+
+def test_folder_source_on_shared_panoramas(shared_data, tmp_path):
+    panos = shared_data / "panoramas"
+    out = tmp_path / "ds"
+    rc = main(["generate", "--out", str(out), "--preset", "tiny", "--n", "2", "--source", f"folder:{panos}",
+               "--source-arg", "max_width=256", "--quiet"])
+    assert rc == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    ids = {r["panorama"] for r in manifest["scenes"].values()}
+    assert len(ids) == 2
+
+
+def test_marker_events_land_where_trajectory_and_calibration_predict(tmp_path):
+    """A bright marker grid: every event must lie near a marker projected with the STORED pose and camera."""
+    from panoscan.format import Scene
+
+    markers = [[float(p), float(t)] for p in range(-180, 180, 20) for t in (-20, 0, 20)]
+    cfg = preset_config("tiny", n=1, sensor="pinhole:128x96:60", sim_preset="ideal",
+                        source_config={"kind": "markers", "height": 512, "markers": markers,
+                                       "marker_sigma_deg": 0.7, "background": 0.1})
+    generate(cfg, tmp_path, progress=False)
+    with Scene(tmp_path / "scenes" / f"{scene_id(0)}.h5") as sc:
+        ev = sc.events()
+        cam = sc.camera
+        assert len(ev) > 500
+        sel = ev[:: max(1, len(ev) // 20000)]
+        R = sc.rotations_at(sel["t"])
+    m = np.array([[np.cos(np.deg2rad(t)) * np.sin(np.deg2rad(p)), np.sin(np.deg2rad(t)),
+                   np.cos(np.deg2rad(t)) * np.cos(np.deg2rad(p))] for p, t in markers])
+    d_cam = np.einsum("nji,mj->nmi", R, m)  # R^T m for every event and marker
+    px, _ = cam.project(d_cam)
+    ex = np.stack([sel["x"], sel["y"]], axis=-1).astype(float)[:, None, :]
+    # markers just outside the image still light its border: count every marker in front of the camera
+    in_front = (d_cam[..., 2] > 0.2) & np.all(np.abs(px - np.array([64, 48])) < 200, axis=-1)
+    dist = np.where(in_front, np.linalg.norm(px - ex, axis=-1), np.inf)
+    nearest = dist.min(axis=1)
+    # 0.7 deg sigma at ~1.85 px/deg: the blob fires out to ~3 sigma = 4 px; a pose or intrinsics error moves it
+    assert np.percentile(nearest, 95) < 6.5, np.percentile(nearest, [50, 95])
+    k = dist.argmin(axis=1)
+    offset = (ex[:, 0, :] - px[np.arange(len(k)), k])
+    assert np.all(np.abs(np.median(offset, axis=0)) < 1.0), np.median(offset, axis=0)
