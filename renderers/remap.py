@@ -1,0 +1,394 @@
+"""The ``remap`` renderer: views of an equirectangular panorama through a real (distorted) lens, fast.
+
+For every sensor pixel the renderer keeps the unit bearing of its centre through the lens model
+(``camera.bearings()``: exact rays through the distortion, so the frame is a real lens image). A frame is
+then one numba kernel, parallel over rows: rotate the bearing by R (camera-to-world), map it to the
+DESIGN.md equirectangular coordinates (u, v), and sample the panorama bilinearly at (u - 0.5, v - 0.5) in
+integer-centre pixel units. Sampling wraps across the phi = +-pi seam and reflects across the poles (the
+row "above" row 0 is row 0 at longitude + 180 deg), so there is no seam anywhere on the sphere.
+
+Antialiasing: when the panorama is denser than the sensor samples it, point samples would alias. The
+renderer keeps a "rip-map" of each panorama: area-averaged (2 x 2 box) levels L of H / 2^L rows, each also
+reduced further in longitude only (k = 0, 1, ...: W / 2^(L + k) columns, pairs of columns averaged). A
+pixel samples it at the level whose latitude pitch pi / H_L matches the sensor's angular pixel pitch at that
+pixel (the larger angle to its right / lower neighbour; linear between two levels), and at the extra
+longitude level where the columns' true angular pitch, (2 pi / W_L) 2^k cos(latitude), matches too (linear
+between two). So the view of a panorama near its poles, where columns crowd together, is filtered as well
+as at the equator. The latitude level depends only on the camera and the panorama height (computed once);
+the longitude level needs the pixel's latitude (per frame; a log2 only beyond ~45 deg latitude).
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+import zlib
+from dataclasses import dataclass
+from typing import Any
+
+import numba
+import numpy as np
+
+from panoscan.errors import PanoScanError
+
+__all__ = ["RemapConfig", "RemapRenderer", "check_rotations", "check_panorama", "sensor_pitch"]
+
+
+@dataclass(frozen=True)
+class RemapConfig:
+    """Configuration of the remap renderer.
+
+    Attributes:
+        antialias: sample an area-averaged rip-map at the sensor's pixel pitch; off gives plain bilinear
+            point samples of the full-resolution panorama.
+        lod_bias: added to the pyramid level (positive: blurrier, negative: sharper, more aliasing).
+        max_levels: most pyramid levels kept (level 0 is the panorama itself).
+        threads: numba threads for a render call; 0 uses numba's current setting.
+    """
+
+    antialias: bool = True
+    lod_bias: float = 0.0
+    max_levels: int = 10
+    threads: int = 0
+
+
+def check_panorama(panorama: Any) -> np.ndarray:
+    """The H x W float32 luminance of a panorama array (or :class:`~renderers.panorama.Panorama`).
+
+    Raises:
+        PanoScanError: not 2-D, not W = 2H, too small, or not finite.
+    """
+    lum = getattr(panorama, "luminance", panorama)
+    arr = np.asarray(lum)
+    if arr.ndim != 2 or arr.shape[1] != 2 * arr.shape[0] or arr.shape[0] < 2:
+        raise PanoScanError(f"panorama must be an H x W luminance array with W = 2H, got shape {arr.shape}")
+    arr = np.ascontiguousarray(arr, dtype=np.float32)
+    if not np.isfinite(arr).all():
+        raise PanoScanError("panorama holds NaN or Inf values (expected finite linear luminance)")
+    return arr
+
+
+def check_rotations(rotations: Any) -> np.ndarray:
+    """``[T, 3, 3]`` float64 rotation matrices (a single 3 x 3 becomes T = 1).
+
+    Raises:
+        PanoScanError: wrong shape, not finite, or not a rotation (orthonormal with det +1, to 1e-4).
+    """
+    R = np.asarray(rotations, dtype=np.float64)
+    if R.shape == (3, 3):
+        R = R[None]
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise PanoScanError(f"rotations must have shape [T, 3, 3], got {R.shape}")
+    if not np.isfinite(R).all():
+        raise PanoScanError("rotations hold NaN or Inf values")
+    if len(R):
+        err = np.abs(np.einsum("tji,tjk->tik", R, R) - np.eye(3)).max()
+        det = np.linalg.det(R)
+        if err > 1e-4 or np.any(det < 0):
+            raise PanoScanError(f"rotations must be orthonormal with det +1 (max |R^T R - I| = {err:.2g}, "
+                                f"min det = {det.min():.3g})")
+    return np.ascontiguousarray(R)
+
+
+def sensor_pitch(bearings: np.ndarray) -> np.ndarray:
+    """Angular pixel pitch (radians) of every sensor pixel: the larger angle to its right / lower neighbour."""
+    b = np.asarray(bearings, dtype=np.float64)
+    h, w = b.shape[:2]
+
+    def angle(a: np.ndarray, c: np.ndarray) -> np.ndarray:
+        return 2.0 * np.arcsin(np.clip(np.linalg.norm(a - c, axis=-1) / 2.0, 0.0, 1.0))
+
+    ax = angle(b[:, 1:], b[:, :-1]) if w > 1 else np.zeros((h, 0))
+    ay = angle(b[1:], b[:-1]) if h > 1 else np.zeros((0, w))
+    px = np.zeros((h, w))
+    py = np.zeros((h, w))
+    if w > 1:
+        px[:, :-1] = ax
+        px[:, -1] = ax[:, -1]
+    if h > 1:
+        py[:-1] = ay
+        py[-1] = ay[-1]
+    return np.maximum(px, py)
+
+
+#: Most extra longitude-only reductions of a level (enough down to cos(latitude) = 1 / 256).
+_MAX_LON_LEVELS = 8
+#: Longitude reduction starts when the columns are denser than the sensor pitch by more than 2^this (sqrt 2,
+#: i.e. beyond 45 deg latitude when the latitude level fits exactly), like trilinear filtering's slack.
+_LON_SLACK = 0.5
+#: Sensor rows per parallel task (scratch buffers are allocated once per task).
+_ROWS_PER_TASK = 8
+
+
+def build_pyramid(pano: np.ndarray, max_levels: int) -> list[np.ndarray]:
+    """Area-downsampled pyramid: level L is H / 2^L x W / 2^L (2 x 2 block means), down to H = 2."""
+    from renderers.gt import area_resize
+
+    levels = [pano]
+    while len(levels) < max_levels and levels[-1].shape[0] >= 4:
+        h = levels[-1].shape[0] // 2
+        levels.append(area_resize(levels[-1], h, 2 * h))
+    return levels
+
+
+def longitude_levels(level: np.ndarray, max_extra: int) -> list[np.ndarray]:
+    """A level and its longitude-only reductions (pairs of columns averaged), widths kept even and >= 4."""
+    out = [level]
+    while len(out) <= max_extra and out[-1].shape[1] % 4 == 0 and out[-1].shape[1] >= 8:
+        a = out[-1]
+        out.append(0.5 * (a[:, 0::2] + a[:, 1::2]))
+    return out
+
+
+def pad_level(level: np.ndarray) -> np.ndarray:
+    """An H x W level padded to (H + 2) x (W + 2) so that bilinear taps never need a branch.
+
+    Rows -1 and H are rows 0 and H - 1 at longitude + 180 deg (the sphere continues across the pole);
+    columns -1 and W wrap around the phi = +-pi seam. W must be even.
+    """
+    H, W = level.shape
+    rows = np.concatenate([np.roll(level[:1], W // 2, axis=1), level, np.roll(level[-1:], W // 2, axis=1)])
+    return np.ascontiguousarray(np.concatenate([rows[:, -1:], rows, rows[:, :1]], axis=1), dtype=np.float32)
+
+
+@numba.njit(inline="always", fastmath=True, cache=True)
+def _sample(pyr, off, H, W, a, b):  # pragma: no cover - compiled
+    """Bilinear sample of a padded H x W level at unit-square equirect coordinates (a, b).
+
+    Pixel centres are at ((j + 0.5) / W, (i + 0.5) / H).
+    """
+    u = a * W - 0.5
+    v = b * H - 0.5
+    xf = math.floor(u)
+    yf = math.floor(v)
+    fx = u - xf
+    fy = v - yf
+    xi = min(max(int(xf) + 1, 0), W)
+    yi = min(max(int(yf) + 1, 0), H)
+    stride = W + 2
+    base = off + yi * stride + xi
+    top = (1.0 - fx) * pyr[base] + fx * pyr[base + 1]
+    bot = (1.0 - fx) * pyr[base + stride] + fx * pyr[base + stride + 1]
+    return (1.0 - fy) * top + fy * bot
+
+
+@numba.njit(inline="always", fastmath=True, cache=True)
+def _sample_level(pyr, offs, hs, ws, kmax, nk, L, kx, a, b):  # pragma: no cover - compiled
+    """Sample latitude level L at continuous extra longitude level kx >= 0 (linear between two)."""
+    k0 = int(kx)
+    fk = kx - k0
+    if k0 >= kmax[L]:
+        k0 = kmax[L]
+        fk = 0.0
+    i = L * nk + k0
+    val = _sample(pyr, offs[i], hs[L], ws[i], a, b)
+    if fk > 0.0:
+        val += fk * (_sample(pyr, offs[i + 1], hs[L], ws[i + 1], a, b) - val)
+    return val
+
+
+# atan(a) = a * P(a^2) on [0, 1], near-minimax fit (max error 1.4e-10 rad, 2e-7 px at W = 8192). A
+# polynomial instead of libm's atan2 / asin lets LLVM vectorise the coordinate loop (about 10x faster).
+# Module-level floats are compile-time constants for numba.
+_C0, _C1, _C2, _C3 = 0.9999999966733465, -0.333333020936595, 0.19999129859020137, -0.14274432571078152
+_C4, _C5, _C6, _C7 = 0.1102865292176563, -0.08713865059747261, 0.06541386132888784, -0.04208818912672554
+_C8, _C9, _C10 = 0.020467892479414728, -0.00639479043673731, 0.0009375620563222209
+_HALF_PI = 0.5 * math.pi
+_PI = math.pi
+_INV_2PI = 0.5 / math.pi
+_INV_PI = 1.0 / math.pi
+
+
+@numba.njit(inline="always", fastmath=True, cache=True)
+def _atan2(y, x):  # pragma: no cover - compiled
+    """atan2(y, x) in [-pi, pi] by the polynomial above (branch-free selects)."""
+    ax = abs(x)
+    ay = abs(y)
+    a = min(ax, ay) / max(max(ax, ay), 1e-300)
+    s = a * a
+    p = ((((((((((_C10 * s + _C9) * s + _C8) * s + _C7) * s + _C6) * s + _C5) * s + _C4) * s + _C3) * s
+             + _C2) * s + _C1) * s + _C0)
+    r = a * p
+    r = _HALF_PI - r if ay > ax else r
+    r = _PI - r if x < 0.0 else r
+    return -r if y < 0.0 else r
+
+
+@numba.njit(fastmath=True, cache=True)
+def _coords_row(bx_, by_, bz_, p0, w, r00, r01, r02, r10, r11, r12, r20, r21, r22, ua, va, ca):  # pragma: no cover
+    """Equirect coordinates (phi / 2pi + 0.5, theta / pi + 0.5) and cos(theta) of a row of rotated bearings."""
+    for col in range(w):
+        p = p0 + col
+        bx = bx_[p]
+        by = by_[p]
+        bz = bz_[p]
+        dx = r00 * bx + r01 * by + r02 * bz
+        dy = r10 * bx + r11 * by + r12 * bz
+        dz = r20 * bx + r21 * by + r22 * bz
+        c = math.sqrt(dx * dx + dz * dz)
+        ua[col] = _atan2(dx, dz) * _INV_2PI + 0.5
+        va[col] = _atan2(dy, c) * _INV_PI + 0.5
+        ca[col] = c
+
+
+@numba.njit(parallel=True, fastmath=False, cache=True)
+def _render_kernel(pyr, offs, hs, ws, kmax, nk, bear, ell, lvl0, lfrac, thr, R, h, w, out):  # pragma: no cover
+    """out[t, p] = rip-map sample of the panorama in the direction R[t] @ bear[p]."""
+    T = R.shape[0]
+    n = T * h
+    nblk = (n + _ROWS_PER_TASK - 1) // _ROWS_PER_TASK
+    for blk in numba.prange(nblk):
+        ua = np.empty(w)
+        va = np.empty(w)
+        ca = np.empty(w)
+        for k in range(blk * _ROWS_PER_TASK, min(n, (blk + 1) * _ROWS_PER_TASK)):
+            t = k // h
+            row = k - t * h
+            p0 = row * w
+            _coords_row(bear[0], bear[1], bear[2], p0, w, R[t, 0, 0], R[t, 0, 1], R[t, 0, 2], R[t, 1, 0],
+                        R[t, 1, 1], R[t, 1, 2], R[t, 2, 0], R[t, 2, 1], R[t, 2, 2], ua, va, ca)
+            for col in range(w):
+                p = p0 + col
+                a = ua[col]
+                b = va[col]
+                L = lvl0[p]
+                f = lfrac[p]
+                kx = 0.0
+                c = ca[col]
+                if c < thr[p]:  # columns denser than the sensor's pitch along longitude: reduce them too
+                    kx = ell[p] - math.log2(max(c, 1e-300)) - (L + f) - _LON_SLACK
+                val = _sample_level(pyr, offs, hs, ws, kmax, nk, L, kx, a, b)
+                if f > 0.0:
+                    val += f * (_sample_level(pyr, offs, hs, ws, kmax, nk, L + 1, kx, a, b) - val)
+                out[t, p] = val
+
+
+class RemapRenderer:
+    """Views of a panorama through a camera, by exact per-pixel rays and antialiased bilinear sampling.
+
+    Registry ``renderers`` / ``remap``. ``RemapRenderer(config)`` or ``RemapRenderer(**config_fields)``.
+    ``render`` is deterministic (each pixel is computed independently, in float64).
+
+    The panorama pyramid is cached by the identity of the panorama array (plus a fingerprint of a sparse
+    sample of its values): do not modify a panorama in place between calls and expect a fresh pyramid.
+    """
+
+    name = "remap"
+    requires: tuple[str, ...] = ()
+    Config = RemapConfig
+
+    def __init__(self, config: RemapConfig | None = None, **kwargs: Any) -> None:
+        if kwargs:
+            from panoscan.config import apply_overrides
+
+            config = apply_overrides(config or RemapConfig(), kwargs)
+        self.config = config or RemapConfig()
+        if self.config.max_levels < 1:
+            raise PanoScanError(f"remap max_levels must be >= 1, got {self.config.max_levels}")
+        if self.config.threads < 0:
+            raise PanoScanError(f"remap threads must be >= 0, got {self.config.threads}")
+        self._pyramids: dict[int, tuple[Any, int, tuple[Any, ...]]] = {}
+        self._tables: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
+
+    # ------------------------------------------------------------------------------------------ caches
+    @staticmethod
+    def _fingerprint(arr: np.ndarray) -> int:
+        h, w = arr.shape
+        sub = arr[:: max(1, h // 16), :: max(1, w // 32)]
+        return zlib.crc32(np.ascontiguousarray(sub).tobytes()) ^ (h << 16) ^ w
+
+    def _pyramid(self, source: Any, pano: np.ndarray) -> tuple[np.ndarray, ...]:
+        key = id(source)
+        fp = self._fingerprint(pano)
+        hit = self._pyramids.get(key)
+        if hit is not None and hit[0]() is source and hit[1] == fp:
+            return hit[2]
+        aa = self.config.antialias
+        lat = build_pyramid(pano, self.config.max_levels if aa else 1)
+        grid = [longitude_levels(lv, _MAX_LON_LEVELS if aa else 0) for lv in lat]
+        nk = max(len(g) for g in grid)
+        padded = [pad_level(lv) for g in grid for lv in g]
+        sizes = np.array([lv.size for lv in padded], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        offs = np.zeros(len(lat) * nk, dtype=np.int64)
+        ws = np.zeros(len(lat) * nk, dtype=np.int64)
+        kmax = np.array([len(g) - 1 for g in grid], dtype=np.int64)
+        i = 0
+        for L, g in enumerate(grid):
+            for k in range(nk):
+                j = i + min(k, len(g) - 1)
+                offs[L * nk + k] = starts[j]
+                ws[L * nk + k] = g[min(k, len(g) - 1)].shape[1]
+            i += len(g)
+        flat = np.concatenate([lv.ravel() for lv in padded]).astype(np.float32)
+        hs = np.array([lv.shape[0] for lv in lat], dtype=np.int64)
+        packed = (flat, offs, hs, ws, kmax, nk)
+        try:
+            ref = weakref.ref(source)
+        except TypeError:  # objects without weakref support: keep a strong reference
+            ref = (lambda obj: (lambda: obj))(source)
+        if len(self._pyramids) >= 4:
+            self._pyramids.pop(next(iter(self._pyramids)))
+        self._pyramids[key] = (ref, fp, packed)
+        return packed
+
+    def _table(self, camera: Any, H: int, n_levels: int) -> tuple[np.ndarray, ...]:
+        key = (camera, H, n_levels, self.config.antialias, self.config.lod_bias)
+        hit = self._tables.get(key)
+        if hit is not None:
+            return hit
+        bear = np.asarray(camera.bearings(), dtype=np.float64)
+        h, w = bear.shape[:2]
+        if (h, w) != (camera.height, camera.width):
+            raise PanoScanError(f"camera bearings have shape {bear.shape}, expected ({camera.height}, "
+                                f"{camera.width}, 3)")
+        if self.config.antialias:
+            ell = np.log2(np.maximum(sensor_pitch(bear), 1e-12) * H / math.pi) + self.config.lod_bias
+            level = np.clip(ell, 0.0, n_levels - 1)
+            # cos(latitude) below which the columns are denser than the pitch by more than 2^_LON_SLACK
+            thr = np.exp2(ell - level - _LON_SLACK)
+        else:
+            ell = level = thr = np.zeros((h, w))
+        l0 = np.minimum(np.floor(level), n_levels - 1).astype(np.int64)
+        frac = (level - l0).astype(np.float64)
+        frac[l0 >= n_levels - 1] = 0.0
+        table = (np.ascontiguousarray(bear.reshape(-1, 3).T), ell.ravel().astype(np.float64), l0.ravel(),
+                 frac.ravel(), thr.ravel().astype(np.float64))
+        if len(self._tables) >= 8:
+            self._tables.pop(next(iter(self._tables)))
+        self._tables[key] = table
+        return table
+
+    # ------------------------------------------------------------------------------------------ render
+    def render(self, panorama: np.ndarray, camera: Any, rotations: np.ndarray) -> np.ndarray:
+        """Render one frame per rotation.
+
+        Args:
+            panorama: H x W (W = 2H) float32 linear luminance (DESIGN.md equirectangular mapping).
+            camera: a :class:`panoscan.geometry.Camera`.
+            rotations: ``[T, 3, 3]`` camera-to-world rotations.
+
+        Returns:
+            ``[T, h, w]`` float32 linear luminance frames.
+
+        Raises:
+            PanoScanError: bad panorama or rotations.
+        """
+        pano = check_panorama(panorama)
+        R = check_rotations(rotations)
+        source = panorama if pano is panorama else getattr(panorama, "luminance", panorama)
+        flat, offs, hs, ws, kmax, nk = self._pyramid(source, pano)
+        bear, ell, l0, frac, thr = self._table(camera, pano.shape[0], len(hs))
+        h, w = camera.height, camera.width
+        out = np.empty((len(R), h * w), dtype=np.float32)
+        if len(R) == 0:
+            return out.reshape(0, h, w)
+        previous = numba.get_num_threads()
+        if self.config.threads:
+            numba.set_num_threads(min(self.config.threads, numba.config.NUMBA_NUM_THREADS))
+        try:
+            _render_kernel(flat, offs, hs, ws, kmax, nk, bear, ell, l0, frac, thr, R, h, w, out)
+        finally:
+            if self.config.threads:
+                numba.set_num_threads(previous)
+        return out.reshape(len(R), h, w)

@@ -1,0 +1,196 @@
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+import renderers
+from panoscan.errors import PanoScanError, UnknownNameError
+from panoscan.geometry import Camera, dir_to_equirect, equirect_grid_dirs, equirect_to_dir, so3_exp
+from renderers.remap import RemapRenderer
+from renderers.synthetic import SyntheticConfig, synthetic_panorama
+
+# Rotations (rotation vectors): identity, yaw 90, looking backward across the phi = +-pi seam, pitched
+# up to 80 deg (the top pole in view), pitched down with roll, an arbitrary one.
+ROTVECS = np.array([[0, 0, 0], [0, np.pi / 2, 0], [0, np.pi, 0], [-1.4, 0, 0], [1.3, 0.4, 0.3],
+                    [0.3, -2.0, 0.5]])
+
+
+def sphere_texture(H, seed=0, n=24, freq=(3.0, 9.0)):
+    """A texture that is smooth on the sphere (also at the poles and the seam): random 3-D plane waves."""
+    rng = np.random.default_rng(seed)
+    d = equirect_grid_dirs(H, 2 * H)
+    k = rng.normal(size=(n, 3))
+    k *= (rng.uniform(*freq, size=n) / np.linalg.norm(k, axis=1))[:, None]
+    ph = rng.uniform(0, 2 * np.pi, n)
+    amp = rng.uniform(0.5, 1.0, n) / n
+    f = 0.5 + np.cos(d @ k.T + ph) @ amp
+
+    def exact(dirs):
+        return 0.5 + np.cos(dirs @ k.T + ph) @ amp
+
+    return f.astype(np.float32), exact
+
+
+def marker_views(camera, rotations, H, sigma_deg):
+    """Per rotation: a marker panorama with markers at chosen pixels of the view, and those pixels."""
+    out = []
+    w, h = camera.width, camera.height
+    targets = np.array([[0.5 * w, 0.5 * h], [0.2 * w, 0.25 * h], [0.8 * w, 0.3 * h], [0.25 * w, 0.8 * h],
+                        [0.85 * w, 0.82 * h]])
+    for R in rotations:
+        d = camera.unproject(targets) @ R.T
+        u, v = dir_to_equirect(d, H, 2 * H)
+        phi = np.degrees((u / (2 * H) - 0.5) * 2 * np.pi)
+        theta = np.degrees((v / H - 0.5) * np.pi)
+        cfg = SyntheticConfig(height=H, kind="markers", markers=tuple(zip(phi.tolist(), theta.tolist())),
+                              marker_sigma_deg=sigma_deg, background=0.0)
+        pano = synthetic_panorama(cfg, 0)
+        px, valid = camera.project(d @ R)  # camera.project(R^T d)
+        assert valid.all()
+        out.append((pano, px))
+    return out
+
+
+def centroid(img, p, radius):
+    x0, y0 = int(round(p[0])), int(round(p[1]))
+    ys, xs = np.mgrid[max(0, y0 - radius):min(img.shape[0], y0 + radius + 1),
+                      max(0, x0 - radius):min(img.shape[1], x0 + radius + 1)]
+    wgt = img[ys, xs].astype(np.float64)
+    return np.array([(wgt * xs).sum() / wgt.sum(), (wgt * ys).sum() / wgt.sum()])
+
+
+@pytest.fixture(scope="module")
+def rotations():
+    return so3_exp(ROTVECS)
+
+
+def test_registry_and_config():
+    r = renderers.create("remap", lod_bias=0.5)
+    assert isinstance(r, RemapRenderer) and r.config.lod_bias == 0.5
+    assert RemapRenderer(RemapRenderer.Config(antialias=False)).config.antialias is False
+    with pytest.raises(UnknownNameError, match="remap"):
+        renderers.create("remapp")
+    with pytest.raises(UnknownNameError):
+        renderers.create("remap", no_such_field=1)
+
+
+def test_matches_independent_cv2_reference(rotations):
+    # Without antialiasing the renderer is bilinear sampling at (u - 0.5, v - 0.5): compare with cv2.remap
+    # on maps built from geometry.dir_to_equirect (BORDER_WRAP; rotations keep away from the poles).
+    pano, _ = sphere_texture(128)
+    cam = Camera.preset("davis346").with_size(87, 65)
+    R = rotations[[0, 1, 2, 5]]
+    frames = RemapRenderer(antialias=False).render(pano, cam, R)
+    b = cam.bearings()
+    for f, Ri in zip(frames, R):
+        u, v = dir_to_equirect(b @ Ri.T, 128, 256)
+        assert v.min() > 1 and v.max() < 127
+        ref = cv2.remap(pano, (u - 0.5).astype(np.float32), (v - 0.5).astype(np.float32), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_WRAP)
+        # cv2 quantises interpolation weights to 1/32
+        np.testing.assert_allclose(f, ref, atol=0.02 * np.ptp(pano))
+        assert np.abs(f - ref).mean() < 2e-3
+
+
+def test_analytic_texture_everywhere_including_seam_and_poles(rotations):
+    pano, exact = sphere_texture(256)
+    cam = Camera.preset("davis346").with_size(116, 87)
+    frames = RemapRenderer().render(pano, cam, rotations)
+    b = cam.bearings()
+    for f, Ri in zip(frames, rotations):
+        np.testing.assert_allclose(f, exact(b @ Ri.T), atol=2e-3)
+    # looking straight at the pole: the sphere continues across it
+    up = so3_exp(np.array([[-np.pi / 2, 0.0, 0.0], [np.pi / 2, 0.3, 0.0]]))
+    for f, Ri in zip(RemapRenderer().render(pano, cam, up), up):
+        np.testing.assert_allclose(f, exact(b @ Ri.T), atol=2e-3)
+
+
+def test_seam_and_pole_symmetries_exact(rotations, rng):
+    pano = rng.random((64, 128)).astype(np.float32)
+    cam = Camera.preset("davis240").with_size(48, 36)
+    r = RemapRenderer()
+    # yaw by pi == panorama rolled by W/2: the seam is invisible
+    Ry = so3_exp(np.array([0.0, np.pi, 0.0]))
+    a = r.render(pano, cam, Ry[None] @ rotations)
+    b = r.render(np.roll(pano, -64, axis=1), cam, rotations)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    # roll by pi == panorama flipped up-down and left-right (poles swap)
+    Rz = so3_exp(np.array([0.0, 0.0, np.pi]))
+    a = r.render(pano, cam, Rz[None] @ rotations)
+    b = r.render(np.ascontiguousarray(pano[::-1, ::-1]), cam, rotations)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_seam_continuity():
+    # A view centred on the seam of a smooth texture has no jump between the columns either side of it.
+    pano, exact = sphere_texture(256, seed=3)
+    cam = Camera.pinhole(64, 48, 60.0)
+    R = so3_exp(np.array([[0.0, np.pi, 0.0]]))
+    f = RemapRenderer(antialias=False).render(pano, cam, R)[0]
+    jumps = np.abs(np.diff(f, axis=1))
+    assert jumps[:, 30:33].max() < 2 * jumps[:, 10:20].max() + 1e-6
+    np.testing.assert_allclose(f, exact(cam.bearings() @ R[0].T), atol=3e-3)
+
+
+def test_antialiasing_of_dense_panorama():
+    # A 1-px checkerboard seen by a small sensor averages to grey with antialiasing, aliases without.
+    board = (np.indices((512, 1024)).sum(axis=0) % 2).astype(np.float32)
+    cam = Camera.pinhole(64, 48, 60.0)
+    R = so3_exp(np.array([[0.0, 0.0, 0.0], [0.2, 1.0, 0.0]]))
+    smooth = RemapRenderer().render(board, cam, R)
+    raw = RemapRenderer(antialias=False).render(board, cam, R)
+    assert abs(smooth.mean() - 0.5) < 0.02 and smooth.std() < 0.05
+    assert raw.std() > 0.15
+
+
+def test_markers_at_predicted_pixels(rotations):
+    cam = Camera.preset("davis346")
+    views = marker_views(cam, rotations, 512, sigma_deg=0.5)
+    r = RemapRenderer()
+    errs = []
+    for (pano, px), Ri in zip(views, rotations):
+        frame = r.render(pano, cam, Ri[None])[0]
+        for p in px:
+            errs.append(np.linalg.norm(centroid(frame, p, 8) - p))
+    assert max(errs) < 0.5, errs
+    assert np.mean(errs) < 0.15
+
+
+def test_deterministic_no_mutation_and_batching(rotations, rng):
+    pano = rng.random((64, 128)).astype(np.float32)
+    before = pano.copy()
+    cam = Camera.preset("dvs128").with_size(32, 32)
+    r = RemapRenderer()
+    a = r.render(pano, cam, rotations)
+    b = RemapRenderer().render(pano.copy(), cam, rotations)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(np.concatenate([r.render(pano, cam, rotations[i:i + 1])
+                                                  for i in range(len(rotations))]), a)
+    np.testing.assert_array_equal(pano, before)
+    assert a.dtype == np.float32 and a.shape == (len(rotations), 32, 32)
+    assert r.render(pano, cam, rotations[:0]).shape == (0, 32, 32)
+    # in-place edit of a cached panorama is noticed (fingerprint)
+    pano[:] = 0.25
+    np.testing.assert_allclose(r.render(pano, cam, rotations[:1]), 0.25, atol=1e-6)
+
+
+def test_bad_inputs(rotations):
+    cam = Camera.pinhole(16, 12, 60.0)
+    r = RemapRenderer()
+    with pytest.raises(PanoScanError, match="W = 2H"):
+        r.render(np.zeros((10, 30), np.float32), cam, rotations)
+    bad = np.zeros((8, 16), np.float32)
+    bad[2, 3] = np.nan
+    with pytest.raises(PanoScanError, match="NaN"):
+        r.render(bad, cam, rotations)
+    with pytest.raises(PanoScanError, match=r"\[T, 3, 3\]"):
+        r.render(np.zeros((8, 16), np.float32), cam, np.zeros((2, 3)))
+    with pytest.raises(PanoScanError, match="orthonormal"):
+        r.render(np.zeros((8, 16), np.float32), cam, 2 * np.eye(3)[None])
+
+
+def test_equirect_helpers_roundtrip():
+    # sanity of the geometry contract the renderer relies on (pixel-centre convention)
+    d = equirect_to_dir(np.array([64.0]), np.array([32.0]), 64, 128)
+    np.testing.assert_allclose(d, [[0.0, 0.0, 1.0]], atol=1e-12)
