@@ -61,8 +61,8 @@ class GenerateConfig:
         max_px: the largest image motion of any sensor pixel between two rendered frames.
         min_rate_hz: the lowest render rate, whatever the motion.
         trajectory_rate_hz: sampling rate of the stored trajectory.
-        dn_white: the simulator's intensity (DN) of the panorama's white level: linear luminance is scaled
-            by ``dn_white / y_white`` before the simulator (v2e's 0-255 DN convention).
+        white_level: the simulator input for the panorama's white: linear luminance is scaled by
+            ``white_level / y_white`` before the simulator, whose sensor units put white at 1.0 (v2e's 255 DN).
         chunk_frames: frames rendered per batch (memory is O(chunk_frames x sensor)).
         store_frames: also store the rendered frames (``/frames``) for debugging and E2VID training.
     """
@@ -85,7 +85,7 @@ class GenerateConfig:
     max_px: float = 0.5
     min_rate_hz: float = 100.0
     trajectory_rate_hz: float = 1000.0
-    dn_white: float = 255.0
+    white_level: float = 1.0
     chunk_frames: int = 32
     store_frames: bool = False
 
@@ -102,8 +102,8 @@ class GenerateConfig:
             raise PanoScanError(f"max_px must be > 0, got {self.max_px}")
         if int(self.chunk_frames) < 1:
             raise PanoScanError(f"chunk_frames must be >= 1, got {self.chunk_frames}")
-        if float(self.dn_white) <= 0:
-            raise PanoScanError(f"dn_white must be > 0, got {self.dn_white}")
+        if float(self.white_level) <= 0:
+            raise PanoScanError(f"white_level must be > 0, got {self.white_level}")
 
 
 #: Named configurations. ``paper`` is PanoScan as the E2Pano paper describes it; ``quick`` is what
@@ -260,7 +260,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     lum = np.asarray(pano.luminance, dtype=np.float32)
     if lum.ndim != 2 or lum.shape[1] != 2 * lum.shape[0]:
         raise PanoScanError(f"scene source {cfg.source!r} returned a panorama of shape {lum.shape}, not H x 2H")
-    scaled = (lum * np.float32(cfg.dn_white / float(pano.y_white))).astype(np.float32)
+    scaled = (lum * np.float32(cfg.white_level / float(pano.y_white))).astype(np.float32)
     t0 = stages.add("source", t0)
 
     traj = sample_scan(cfg.scan, seeds["scan"], rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
@@ -290,7 +290,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
                     n_pos += int(np.count_nonzero(ev["p"] > 0))
                     t0 = stages.add("write", t0)
             if cfg.store_frames:
-                writer.append_frames((frames / np.float32(cfg.dn_white)).astype(np.float32), t_chunk)
+                writer.append_frames((frames * np.float32(float(pano.y_white) / cfg.white_level)).astype(np.float32), t_chunk)
                 t0 = stages.add("write", t0)
         writer.write_trajectory(traj.t_us, traj.q)
         H = int(cfg.gt_height)
@@ -305,7 +305,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
             sensor=cfg.sensor, scan={"preset": traj.preset, "params": traj.params},
             simulator=to_dict(sim_cfg), simulator_seed=seeds["simulator"],
             renderer={"name": cfg.renderer, "config": cfg.renderer_config},
-            dn_white=float(cfg.dn_white), y_white=float(pano.y_white), frames_rendered=int(len(times)),
+            white_level=float(cfg.white_level), y_white=float(pano.y_white), frames_rendered=int(len(times)),
             config_hash=config_hash(cfg), generate_config=to_dict(cfg),
         )
     t0 = stages.add("write", t0)

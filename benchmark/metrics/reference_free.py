@@ -143,10 +143,10 @@ class SensorTransform:
     def from_attrs(cls, attrs: dict[str, Any] | None) -> SensorTransform:
         """The transform of a PanoScan scene from its root attributes (the defaults when they are absent).
 
-        A scene written by ``panoscan generate`` stores ``dn_white`` (linear luminance is scaled by
-        ``dn_white / y_white`` before the simulator) and ``simulator`` (the SimulatorConfig dict, with
-        ``intensity_scale`` and ``lin_log_threshold`` in the simulator's units): then ``dn_white`` here is
-        their product and ``form`` is ``"tangent"``.
+        A scene written by ``panoscan generate`` stores ``white_level`` (linear luminance is scaled by
+        ``white_level / y_white`` before the simulator; older files: ``dn_white``) and ``simulator`` (the
+        SimulatorConfig dict, with ``intensity_scale`` and ``lin_log_threshold`` in the simulator's units):
+        then ``dn_white`` here is their product and ``form`` is ``"tangent"``.
         """
         attrs = dict(attrs or {})
         sim = attrs.get("simulator")
@@ -162,7 +162,7 @@ class SensorTransform:
             v = d.get(key, default)
             return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else default
 
-        scale = num(attrs, "dn_white", 1.0) * num(sim, "intensity_scale", 1.0)
+        scale = num(attrs, "white_level", num(attrs, "dn_white", 1.0)) * num(sim, "intensity_scale", 1.0)
         return cls(dn_white=scale, lin_log_threshold=num(sim, "lin_log_threshold", 0.0), form="tangent")
 
 
