@@ -20,7 +20,15 @@ __all__ = ["main", "build_parser", "COMMANDS"]
 
 #: Subcommand modules, in the order ``--help`` shows them.
 COMMANDS: tuple[str, ...] = (
+    "generate",
+    "simulate",
+    "bench",
+    "leaderboard",
+    "inspect",
     "ls",
+    "validate",
+    "info",
+    "weights",
 )
 
 
@@ -55,7 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code (0 ok, 1 a user-facing error, 2 bad usage, 130 interrupted)."""
     parser = build_parser()
-    args = parser.parse_args(list(argv) if argv is not None else None)
+    argv = list(argv) if argv is not None else sys.argv[1:]
+    args = parser.parse_args(argv)
+    args.argv = argv
     args.quiet = getattr(args, "quiet", False)
     args.json = getattr(args, "json", False)
     if not getattr(args, "_run", None):

@@ -20,10 +20,29 @@ GROUPS: tuple[str, ...] = ("methods", "renderers", "scenes", "metrics")
 
 #: Built-in plugins. Keep each group sorted by name.
 BUILTINS: dict[str, dict[str, str]] = {
-    "methods": {},
-    "renderers": {},
-    "scenes": {},
-    "metrics": {},
+    "methods": {
+        "accumulate": "baselines.accumulate:Accumulate",
+        "gray": "baselines.gray:Gray",
+    },
+    "renderers": {
+        "mitsuba": "renderers.mitsuba_render:MitsubaRenderer",
+        "remap": "renderers.remap:RemapRenderer",
+    },
+    "scenes": {
+        "folder": "renderers.sources:FolderSource",
+        "procedural": "renderers.procedural:ProceduralSource",
+        "synthetic": "renderers.synthetic:SyntheticSource",
+    },
+    "metrics": {
+        "brisque": "benchmark.metrics.brisque_live:BRISQUE",
+        "e_align": "benchmark.metrics.reference_free:E_ALIGN",
+        "js_divergence": "benchmark.metrics.reference_free:JS_DIVERGENCE",
+        "lpips": "benchmark.metrics.lpips_alex:LPIPS",
+        "psnr": "benchmark.metrics.full_reference:PSNR",
+        "rotation_rmse": "benchmark.metrics.trajectory:ROTATION_RMSE",
+        "rotation_rmse_global": "benchmark.metrics.trajectory:ROTATION_RMSE_GLOBAL",
+        "ssim": "benchmark.metrics.full_reference:SSIM",
+    },
 }
 
 _runtime: dict[str, dict[str, str]] = {g: {} for g in GROUPS}

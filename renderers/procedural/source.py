@@ -1,0 +1,230 @@
+"""The ``procedural`` scene source: seeded 3-D worlds path-traced by Mitsuba into equirectangular panoramas.
+
+Each (index, seed) draws one world from a family (street, park, room) with its own numpy generator
+``default_rng(SeedSequence(seed, spawn_key=(index,)))`` (the same stream as ``SeedSequence(seed).spawn``'s
+index-th child), builds it (:mod:`renderers.procedural.street`, ``park``, ``room``) and renders it with the
+equirectangular sensor of :mod:`renderers.procedural.sensor`. Same (index, seed, config) -> identical
+pixels (checked in the tests for ``llvm_ad_rgb``).
+
+Identity: ``id = "procedural-<family>-<first 8 hex of the world hash>"`` where the world hash is the
+sha256 of the canonical JSON (sorted keys, no spaces) of ``{"generator", "family", "index", "seed",
+"params"}``: the same world at any resolution has the same id. ``sha256`` hashes that plus the render
+settings (height, spp, max_depth, variant, texel density), so it identifies the pixels.
+
+``y_white`` is the 99.5th percentile of the luminance (:data:`Y_WHITE_PERCENTILE`): the sun disc and
+specular glints (HDR, often 1e3-1e4 x the median) clip, the rest maps into [0, 1].
+
+Cost: H x 2H x spp samples. Measured on the shared 2-core machine (llvm_ad_rgb, other jobs running, a
+street world): 512 x 1024 at 16 spp 29-46 s, 1024 x 2048 at 16 spp 68 s, 2048 x 4096 at 4 spp 142 s,
+i.e. 0.2-0.5 M samples/s. The default (2048 rows, 8 spp) follows the issue (sensor views no blurrier
+than a 640 x 480, 70 degree sensor: 11 px/deg); 1024 rows (5.7 px/deg) suffice for DAVIS346/240-class
+sensors at a quarter of the cost, and ``height=512`` is the quick look.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from panoscan.config import apply_overrides, to_dict
+from panoscan.errors import PanoScanError, unknown_name
+from renderers.panorama import Panorama
+
+__all__ = ["ProceduralConfig", "ProceduralSource", "FAMILIES", "GENERATOR_VERSION", "Y_WHITE_PERCENTILE",
+           "make_world", "world_rng"]
+
+#: The world families and the module:function that builds each.
+FAMILIES: dict[str, str] = {
+    "street": "renderers.procedural.street:build_street",
+    "park": "renderers.procedural.park:build_park",
+    "room": "renderers.procedural.room:build_room",
+}
+#: Bumped when a change to the builders changes the worlds drawn for a seed (part of every hash).
+GENERATOR_VERSION = 1
+#: Percentile of the luminance used as ``y_white``.
+Y_WHITE_PERCENTILE = 99.5
+#: ``len()`` of the source: the number of distinct indices (worlds are drawn per index, unbounded in practice).
+NUM_WORLDS = 2 ** 31
+
+
+@dataclass(frozen=True)
+class ProceduralConfig:
+    """Settings of the procedural source.
+
+    Attributes:
+        height: panorama rows H (width 2H). 2048 gives sensor views no blurrier than a 640 x 480 sensor
+            with a 70 degree lens; 512 is a quick look.
+        spp: samples per pixel (Monte Carlo noise falls as 1/sqrt(spp)); rendered in power-of-two passes.
+        max_depth: path depth (2 = direct light only; 4 = two indirect bounces, needed indoors).
+        families: relative weights of (street, park, room); a zero weight excludes the family.
+        variant: Mitsuba variant; ``fallback_variant`` is used with a warning when it cannot be set.
+        fallback_variant: see ``variant``.
+        texel_density: texture texels per metre; 0 = automatic (H / 32, clamped to [4, 64]), so small test
+            renders build small textures.
+        denoise: strength of an edge-preserving (bilateral, in log luminance) smoothing applied after
+            rendering; 0 disables it.
+        max_samples_per_pass: bound on H * W * spp per Mitsuba call (memory; about 60 bytes a sample).
+    """
+
+    height: int = 2048
+    spp: int = 8
+    max_depth: int = 4
+    families: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    variant: str = "llvm_ad_rgb"
+    fallback_variant: str = "scalar_rgb"
+    texel_density: float = 0.0
+    denoise: float = 0.0
+    max_samples_per_pass: int = 1 << 24
+
+    def __post_init__(self) -> None:
+        if self.height < 4 or self.height % 2:
+            raise PanoScanError(f"ProceduralConfig.height must be an even integer >= 4, got {self.height}")
+        if self.spp < 1:
+            raise PanoScanError(f"ProceduralConfig.spp must be >= 1, got {self.spp}")
+        if self.max_depth < 1:
+            raise PanoScanError(f"ProceduralConfig.max_depth must be >= 1, got {self.max_depth}")
+        if len(self.families) != len(FAMILIES) or any(x < 0 for x in self.families) or not sum(self.families):
+            raise PanoScanError(f"ProceduralConfig.families must be {len(FAMILIES)} non-negative weights for "
+                                f"{', '.join(FAMILIES)} with a positive sum, got {self.families}")
+        if self.texel_density < 0 or self.denoise < 0:
+            raise PanoScanError("ProceduralConfig.texel_density and denoise must be >= 0, got "
+                                f"{self.texel_density}, {self.denoise}")
+
+    @property
+    def px_per_m(self) -> float:
+        """Texture density actually used (texels per metre)."""
+        return float(self.texel_density) if self.texel_density else float(min(64.0, max(4.0, self.height / 32)))
+
+
+def _canonical(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_jsonable)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _clean(obj: Any) -> Any:
+    """Round-trip through JSON so meta holds plain Python types."""
+    return json.loads(_canonical(obj))
+
+
+def world_rng(index: int, seed: int) -> np.random.Generator:
+    """The generator a world is drawn from (the index-th child of ``SeedSequence(seed)``)."""
+    if index < 0 or seed < 0:
+        raise PanoScanError(f"procedural: index and seed must be >= 0, got index={index}, seed={seed}")
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(index),)))
+
+
+def _import_builder(family: str) -> Any:
+    import importlib
+
+    module, _, attr = FAMILIES[family].partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def make_world(index: int, seed: int, config: ProceduralConfig, family: str | None = None) -> Any:
+    """Draw and build the world of (index, seed); ``family`` forces a family (else drawn by weight).
+
+    Returns:
+        the :class:`~renderers.procedural.geometry.World`, with ``world.params`` the drawn parameters.
+    """
+    from renderers.procedural.geometry import World
+    from renderers.procedural.kit import Kit
+
+    rng = world_rng(index, seed)
+    names = list(FAMILIES)
+    weights = np.asarray(config.families, np.float64)
+    drawn = names[int(rng.choice(len(names), p=weights / weights.sum()))]
+    if family is not None:
+        if family not in FAMILIES:
+            raise unknown_name("procedural family", family, names)
+        drawn = family
+    layout_seed = int(rng.integers(0, 2 ** 63))
+    tex_seed = int(rng.integers(0, 2 ** 63))
+    render_seed = int(rng.integers(0, 2 ** 32))
+    world = World(family=drawn, camera=(0.0, 1.5, 0.0))
+    kit = Kit(world, np.random.default_rng(layout_seed), np.random.SeedSequence(tex_seed), config.px_per_m)
+    params = _import_builder(drawn)(kit)
+    world.params = _clean({"layout_seed": layout_seed, "texture_seed": tex_seed, "render_seed": render_seed,
+                           "sky": world.sky, **params})
+    return world
+
+
+def _denoise(rgb: np.ndarray, strength: float) -> np.ndarray:
+    """Edge-preserving smoothing of the chroma-preserving log luminance (cv2 bilateral filter)."""
+    import cv2
+
+    from renderers.color import rgb_to_luminance
+
+    y = rgb_to_luminance(rgb)
+    logy = np.log(np.maximum(y, 1e-6)).astype(np.float32)
+    sm = cv2.bilateralFilter(logy, d=5, sigmaColor=0.25 * strength, sigmaSpace=1.0 + strength)
+    gain = np.exp(sm - logy)[..., None]
+    return (rgb * gain).astype(np.float32)
+
+
+class ProceduralSource:
+    """Seeded procedural 3-D worlds (street, park, room) rendered by Mitsuba into equirectangular panoramas.
+
+    Construct as ``ProceduralSource(config)`` or ``ProceduralSource(**overrides)`` (or both: overrides
+    apply on top of ``config``; string values are converted to the field types).
+    """
+
+    name = "procedural"
+    requires: tuple[str, ...] = ("mitsuba",)
+    Config = ProceduralConfig
+
+    def __init__(self, config: ProceduralConfig | None = None, **overrides: Any) -> None:
+        cfg = config if config is not None else ProceduralConfig()
+        if not isinstance(cfg, ProceduralConfig):
+            raise PanoScanError(f"ProceduralSource: config must be a ProceduralConfig, got {type(cfg).__name__}")
+        self.config = apply_overrides(cfg, overrides) if overrides else cfg
+        self.last_variant: str | None = None
+
+    def __len__(self) -> int:
+        """Distinct indices (:data:`NUM_WORLDS`); each index draws a fresh world, so it is effectively unbounded."""
+        return NUM_WORLDS
+
+    def world(self, index: int, seed: int, family: str | None = None) -> Any:
+        """The world (geometry, materials, parameters) of (index, seed) without rendering it."""
+        return make_world(index, seed, self.config, family)
+
+    def panorama(self, index: int, seed: int, family: str | None = None, progress: Any = None) -> Panorama:
+        """Render the panorama of (index, seed); ``family`` forces a family (tests, inspection)."""
+        from renderers.color import rgb_to_luminance
+        from renderers.procedural.render import render_world
+
+        cfg = self.config
+        world = self.world(index, seed, family)
+        ident = {"generator": GENERATOR_VERSION, "family": world.family, "index": int(index), "seed": int(seed),
+                 "params": world.params}
+        world_hash = hashlib.sha256(_canonical(ident).encode()).hexdigest()
+        render_cfg = {"height": cfg.height, "spp": cfg.spp, "max_depth": cfg.max_depth,
+                      "px_per_m": cfg.px_per_m, "denoise": cfg.denoise}
+        rgb, used = render_world(world, height=cfg.height, spp=cfg.spp, max_depth=cfg.max_depth,
+                                 seed=int(world.params["render_seed"]),
+                                 variant=cfg.variant, fallback=cfg.fallback_variant,
+                                 max_samples_per_pass=cfg.max_samples_per_pass, progress=progress)
+        self.last_variant = used
+        if cfg.denoise > 0:
+            rgb = _denoise(rgb, cfg.denoise)
+        lum = np.maximum(rgb_to_luminance(rgb), 0.0).astype(np.float32)
+        sha = hashlib.sha256(_canonical({**ident, "render": {**render_cfg, "variant": used}}).encode()).hexdigest()
+        y_white = float(np.percentile(lum, Y_WHITE_PERCENTILE))
+        if not math.isfinite(y_white) or y_white <= 0:
+            y_white = float(lum.max()) if lum.max() > 0 else 1.0
+        meta = {"family": world.family, "index": int(index), "seed": int(seed), "generator": GENERATOR_VERSION,
+                "world_sha256": world_hash, "render": {**render_cfg, "variant": used},
+                "y_white_percentile": Y_WHITE_PERCENTILE, "params": world.params, "config": to_dict(cfg)}
+        return Panorama(id=f"procedural-{world.family}-{world_hash[:8]}", luminance=lum, sha256=sha, rgb=rgb,
+                        y_white=y_white, meta=meta)

@@ -1,0 +1,168 @@
+"""Procedural Mitsuba worlds: sensor mapping, determinism, families, the inspect contact sheet."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from panoscan.errors import PanoScanError
+
+mi = pytest.importorskip("mitsuba")
+
+from renderers.procedural import FAMILIES, ProceduralConfig, ProceduralSource  # noqa: E402
+from renderers.procedural.geometry import Material, World  # noqa: E402
+from renderers.procedural.sensor import direction_to_pixel, equirect_direction  # noqa: E402
+
+pytestmark = pytest.mark.mitsuba
+
+H = 64
+SPP = 2
+
+
+@pytest.fixture(scope="module")
+def source() -> ProceduralSource:
+    return ProceduralSource(height=H, spp=SPP, max_depth=3)
+
+
+@pytest.fixture(scope="module")
+def panos(source: ProceduralSource) -> dict:
+    return {f: source.panorama(0, 11, family=f) for f in FAMILIES}
+
+
+def test_numpy_mapping_round_trip() -> None:
+    u = np.array([0.5, 64.0, 100.25, 127.5])
+    v = np.array([0.5, 32.0, 10.0, 63.5])
+    uu, vv = direction_to_pixel(equirect_direction(u, v, 64, 128), 64, 128)
+    np.testing.assert_allclose(uu, u, atol=1e-9)
+    np.testing.assert_allclose(vv, v, atol=1e-9)
+    # phi = 0 is the centre column, +z forward; theta positive down (+y)
+    np.testing.assert_allclose(equirect_direction(np.array(64.0), np.array(32.0), 64, 128), [0, 0, 1], atol=1e-12)
+    assert equirect_direction(np.array(64.0), np.array(48.0), 64, 128)[1] > 0
+
+
+def _marker_world(dirs: list[np.ndarray], dist: float, radius: float) -> World:
+    w = World(family="test", camera=(0.0, 0.0, 0.0))
+    m = w.material("marker", Material("emitter", radiance=(50.0, 50.0, 50.0)))
+    for d in dirs:
+        p_g = np.diag([1.0, -1.0, -1.0]) @ (d * dist)  # our frame -> G frame (Rx(180) is its own inverse)
+        m.blob(p_g, (radius, radius, radius), np.random.default_rng(0), subdiv=2, bumps=0.0)
+    return w
+
+
+def test_sensor_marker_lands_where_the_mapping_predicts() -> None:
+    from renderers.procedural.render import render_world
+
+    height = 128
+    angles = [(40.0, -10.0), (-120.0, 30.0), (170.0, 5.0)]
+    dirs = []
+    for phi, theta in angles:
+        p, t = np.deg2rad(phi), np.deg2rad(theta)
+        dirs.append(np.array([np.cos(t) * np.sin(p), np.sin(t), np.cos(t) * np.cos(p)]))
+    w = _marker_world(dirs, 10.0, 0.25)
+    rgb, _ = render_world(w, height=height, spp=16, max_depth=2, seed=1)
+    y = rgb.mean(axis=2)
+    assert y.max() > 1.0
+    for d in dirs:
+        u, v = direction_to_pixel(d, height, 2 * height)
+        i0, j0 = int(v), int(u)
+        win = y[max(i0 - 6, 0):i0 + 7, max(j0 - 6, 0):j0 + 7]
+        ii, jj = np.nonzero(win > 0.05 * y.max())
+        assert len(ii) > 0, f"no marker near {(u, v)}"
+        wts = win[ii, jj]
+        ci = np.sum((ii + max(i0 - 6, 0) + 0.5) * wts) / wts.sum()
+        cj = np.sum((jj + max(j0 - 6, 0) + 0.5) * wts) / wts.sum()
+        assert abs(ci - v) < 1.0 and abs(cj - u) < 1.0, (ci, cj, v, u)
+    # nothing elsewhere: the markers are the only light
+    assert np.count_nonzero(y > 0.05 * y.max()) < 3 * 40
+
+
+def test_each_family_renders(panos: dict) -> None:
+    for family, p in panos.items():
+        assert p.id.startswith(f"procedural-{family}-") and len(p.id) == len(f"procedural-{family}-") + 8
+        assert p.luminance.shape == (H, 2 * H) and p.luminance.dtype == np.float32
+        assert p.rgb is not None and p.rgb.shape == (H, 2 * H, 3) and p.rgb.dtype == np.float32
+        assert np.isfinite(p.rgb).all() and (p.luminance >= 0).all()
+        assert p.y_white > 0 and np.isfinite(p.y_white)
+        assert np.mean(p.luminance > 0) > 0.5, f"{family}: mostly black"
+        assert len(p.sha256) == 64 and p.meta["family"] == family
+        json.dumps(p.meta)  # JSON-able
+        assert p.meta["params"]["sky"]["sun_elevation_deg"] >= 10
+    assert len({p.sha256 for p in panos.values()}) == len(panos)
+
+
+def test_outdoor_sky_is_up(panos: dict) -> None:
+    for family in ("street", "park"):
+        y = panos[family].luminance
+        # the top rows see sky (bright and bluish), the bottom rows the ground
+        rgb = panos[family].rgb
+        assert rgb[:4, :, 2].mean() > rgb[:4, :, 0].mean()
+        assert y[:3].mean() > 0 and y[-3:].mean() > 0
+
+
+def test_deterministic(source: ProceduralSource, panos: dict) -> None:
+    again = source.panorama(0, 11, family="street")
+    assert again.id == panos["street"].id and again.sha256 == panos["street"].sha256
+    assert np.array_equal(again.rgb, panos["street"].rgb)
+
+
+def test_different_seeds_differ(source: ProceduralSource, panos: dict) -> None:
+    other = source.panorama(0, 12, family="street")
+    assert other.id != panos["street"].id
+    assert np.abs(other.luminance - panos["street"].luminance).mean() > 1e-3 * panos["street"].y_white
+    # the layout does not depend on the resolution; the texture detail does not move anything
+    a = ProceduralSource(height=64).world(3, 5).params
+    b = ProceduralSource(height=512).world(3, 5).params
+    assert a == b
+    assert ProceduralSource().world(3, 6).params != a
+
+
+def test_config_and_registry() -> None:
+    from panoscan import registry
+
+    assert registry.get("scenes", "procedural") is ProceduralSource
+    with pytest.raises(PanoScanError, match="height"):
+        ProceduralConfig(height=5)
+    with pytest.raises(PanoScanError, match="families"):
+        ProceduralConfig(families=(0.0, 0.0, 0.0))
+    src = ProceduralSource(ProceduralConfig(height=32), spp="3")
+    assert src.config.height == 32 and src.config.spp == 3
+    assert len(src) > 10 ** 6
+    with pytest.raises(PanoScanError, match="family"):
+        src.world(0, 0, family="moon")
+    # the family weights are honoured
+    only_rooms = ProceduralSource(families=(0.0, 0.0, 1.0))
+    assert {only_rooms.world(i, 0).family for i in range(5)} == {"room"}
+
+
+def test_cli_inspect_writes_contact_sheet(tmp_path) -> None:
+    import cv2
+
+    from panoscan.cli import main
+
+    out = tmp_path / "sheet.png"
+    rc = main(["inspect", "--source", "procedural", "--n", "2", "--height", "32", "--spp", "1", "--cols", "2",
+               "--out", str(out), "--quiet"])
+    assert rc == 0 and out.exists()
+    img = cv2.imread(str(out))
+    assert img.shape == (32 + 2 * 4, 2 * 64 + 3 * 4, 3)
+    assert img[4:36, 4:68].std() > 1.0  # a real picture, not a flat tile
+
+
+def test_cli_inspect_path_not_implemented(tmp_path, capsys) -> None:
+    from panoscan.cli import main
+
+    rc = main(["inspect", str(tmp_path / "scene.h5")])
+    assert rc == 1
+    assert "not implemented" in capsys.readouterr().err
+
+
+def test_make_grid_layout() -> None:
+    from panoscan.contact_sheet import make_grid
+
+    imgs = [np.full((10, 20, 3), k / 4, np.float32) for k in range(5)]
+    sheet = make_grid(imgs, [f"#{k}" for k in range(5)], cols=3, gap=2)
+    assert sheet.dtype == np.uint8 and sheet.shape == (2 * 10 + 3 * 2, 3 * 20 + 4 * 2, 3)
+    with pytest.raises(PanoScanError):
+        make_grid(imgs, ["a"], cols=2)
