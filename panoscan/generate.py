@@ -179,16 +179,6 @@ def resolve_sensor(spec: str) -> Any:
     return Camera.preset(spec)
 
 
-def open_scene_source(spec: str, config: dict[str, Any] | None = None) -> Any:
-    """A scene source from ``name`` or ``name:ARG`` (e.g. ``folder:/data/panos``) through the registry."""
-    from panoscan import registry
-
-    name, sep, arg = spec.partition(":")
-    cls = registry.get("scenes", name)
-    config = dict(config or {})
-    return cls(arg, **config) if sep else cls(**config)
-
-
 def simulator_config(cfg: GenerateConfig, rng: np.random.Generator) -> Any:
     """The simulator parameters of one scene: a preset, or a per-scene draw (threshold diversity)."""
     from simulator import SimulatorConfig
@@ -237,6 +227,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     from renderers import create as create_renderer
     from renderers.gt import gt_luma
     from renderers.sampling import plan_render_times
+    from renderers.sources import open_source
     from simulator import EventSimulator
 
     stages = _Stages()
@@ -245,7 +236,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     seeds = scene_seeds(cfg.seed, index)
     split = scene_split(cfg, index)
     source = _cached(f"source:{cfg.source}:{json.dumps(cfg.source_config, sort_keys=True)}",
-                     lambda: open_scene_source(cfg.source, cfg.source_config))
+                     lambda: open_source(cfg.source, **cfg.source_config))
     renderer = _cached(f"renderer:{cfg.renderer}:{json.dumps(cfg.renderer_config, sort_keys=True)}",
                        lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
     camera = resolve_sensor(cfg.sensor)

@@ -2,7 +2,9 @@
 
 ``panoscan inspect --source procedural --n 16 --out sheet.png`` renders the first N panoramas of a source
 (indices 0..N-1 with ``--seed``), tone-maps them (display luma of DESIGN.md: sRGB of Y / y_white, in
-colour) and writes a labelled grid PNG. ``panoscan inspect SCENE.h5`` (a scene file) is not implemented yet.
+colour) and writes a labelled grid PNG. ``panoscan inspect SCENE.h5 [--out PNG]`` writes a scene file's
+contact sheet: GT luma, coverage mask, the event-count panorama (events mapped to the sphere with the stored
+trajectory and calibration: it must line up with the GT's edges), stored frames if any, and the trajectory.
 """
 
 from __future__ import annotations
@@ -21,12 +23,13 @@ HELP = "contact sheet of a scene source's panoramas (--source), or inspect a sce
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``panoscan inspect``."""
     p.add_argument("path", nargs="?", default=None, metavar="SCENE.h5",
-                   help="a scene file to inspect (not implemented yet)")
+                   help="a scene file: write its contact sheet (default next to it, SCENE.png)")
     p.add_argument("--source", default=None, metavar="SPEC",
                    help="a scene source: 'procedural' or NAME[:ARG] of the scenes registry")
     p.add_argument("--n", type=int, default=16, help="number of panoramas (indices 0..N-1)")
     p.add_argument("--seed", type=int, default=0, help="seed passed to every panorama(index, seed)")
-    p.add_argument("--out", default="contact_sheet.png", metavar="PNG", help="where to write the sheet")
+    p.add_argument("--out", default=None, metavar="PNG",
+                   help="where to write the sheet (default: contact_sheet.png, or SCENE.png for a scene file)")
     p.add_argument("--height", type=int, default=256,
                    help="panorama rows for sources that render (procedural); width is 2x")
     p.add_argument("--spp", type=int, default=None, help="samples per pixel for rendering sources")
@@ -34,22 +37,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tile-width", type=int, default=None, help="tile width in pixels (default 2 x height)")
     p.add_argument("--source-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="a source config override (repeatable), e.g. families=1,0,0")
-
-
-def _open_source(spec: str, overrides: dict) -> object:
-    name, _, arg = spec.partition(":")
-    try:
-        from renderers.sources import open_source  # the shared parser, when present
-    except ImportError:
-        open_source = None
-    if open_source is not None:
-        return open_source(spec, **overrides)
-    from panoscan import registry
-
-    cls = registry.get("scenes", name)
-    if arg:
-        return cls(arg, **overrides)
-    return cls(**overrides)
 
 
 def _source_overrides(spec: str, args: argparse.Namespace) -> dict:
@@ -73,8 +60,15 @@ def _source_overrides(spec: str, args: argparse.Namespace) -> dict:
 def run(args: argparse.Namespace) -> int:
     """Write a contact sheet of a source's panoramas."""
     if args.path is not None:
-        raise PanoScanError(f"inspect {args.path}: inspecting scene files is not implemented yet "
-                            "(use --source SPEC for a contact sheet of a scene source)")
+        if args.source:
+            raise PanoScanError("inspect: give a scene file or --source SPEC, not both")
+        from panoscan.inspect_scene import scene_contact_sheet
+
+        out, facts = scene_contact_sheet(args.path, args.out)
+        emit(args, {"out": str(out), **facts},
+             f"wrote {out} ({facts['events']:,} events, coverage {100 * facts['coverage']:.1f} %, "
+             f"{facts['frames_shown']} frames shown)")
+        return 0
     if not args.source:
         raise PanoScanError("inspect: give a scene file or --source SPEC (e.g. --source procedural)")
     if args.n < 1:
@@ -85,8 +79,9 @@ def run(args: argparse.Namespace) -> int:
 
     from panoscan.contact_sheet import make_grid, write_png
     from renderers.color import srgb_encode
+    from renderers.sources import open_source
 
-    source = _open_source(args.source, _source_overrides(args.source, args))
+    source = open_source(args.source, **_source_overrides(args.source, args))
     try:
         total = len(source)  # type: ignore[arg-type]
     except TypeError:
@@ -116,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     if bar is not None:
         bar.close()
     sheet = make_grid(images, labels, cols=args.cols, tile_width=args.tile_width or 2 * args.height)
-    out = write_png(args.out, sheet)
+    out = write_png(args.out or "contact_sheet.png", sheet)
     emit(args, {"out": str(out), "size": [int(sheet.shape[1]), int(sheet.shape[0])], "seed": args.seed,
                 "source": args.source, "panoramas": rows},
          f"wrote {out} ({sheet.shape[1]} x {sheet.shape[0]}, {n} panoramas)")

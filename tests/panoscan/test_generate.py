@@ -201,3 +201,16 @@ def test_marker_events_land_where_trajectory_and_calibration_predict(tmp_path):
     k = dist.argmin(axis=1)
     offset = (ex[:, 0, :] - px[np.arange(len(k)), k])
     assert np.all(np.abs(np.median(offset, axis=0)) < 1.0), np.median(offset, axis=0)
+
+
+def test_inspect_scene_writes_a_contact_sheet(tiny_dataset, tmp_path, capsys):
+    import cv2
+
+    out = tmp_path / "sheet.png"
+    assert main(["inspect", str(tiny_dataset / "scenes" / f"{scene_id(0)}.h5"), "--out", str(out), "--json"]) == 0
+    facts = json.loads(capsys.readouterr().out)
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[1] == 1024 and img.shape[0] > 3 * 512
+    with h5py.File(tiny_dataset / "scenes" / f"{scene_id(0)}.h5", "r") as f:
+        assert facts["events"] == f["events/t"].shape[0]
+        assert abs(facts["coverage"] - f["gt/mask"][...].mean()) < 1e-9

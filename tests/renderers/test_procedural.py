@@ -150,12 +150,13 @@ def test_cli_inspect_writes_contact_sheet(tmp_path) -> None:
     assert img[4:36, 4:68].std() > 1.0  # a real picture, not a flat tile
 
 
-def test_cli_inspect_path_not_implemented(tmp_path, capsys) -> None:
+def test_cli_inspect_missing_scene_file_is_one_line(tmp_path, capsys) -> None:
     from panoscan.cli import main
 
     rc = main(["inspect", str(tmp_path / "scene.h5")])
     assert rc == 1
-    assert "not implemented" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "scene.h5" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 def test_make_grid_layout() -> None:

@@ -1,0 +1,299 @@
+"""Simulate DVS events from a video, a folder of images or a frame stack.
+
+INPUT is one of
+
+- a video file (anything OpenCV reads; its frame rate is used unless --fps or --timestamps is given),
+- a folder of images (sorted by name; png, jpg, tif, bmp, exr, ...),
+- an ``.npy`` stack (T x H x W, or T x H x W x 3 RGB) or an ``.npz`` with one array (or one named
+  ``frames``).
+
+Pixel values become linear luminance: uint8 is sRGB-decoded to linear and divided by 255, uint16 is
+taken as linear and divided by 65535, float is taken as linear luminance as is; colour becomes luminance
+with the Rec.709 weights (videos and image files are read as BGR, stacks as RGB). With --sensor the
+frames are resized (area averaging when shrinking) to that camera preset's size.
+
+OUT ending in ``.h5`` is a scene-format file with the events and the simulator settings as attributes
+(no trajectory or ground truth); any other name gets a text file with one ``t x y p`` line per event
+(t in microseconds, p = -1 or +1). The output is written under a temporary name and renamed when
+complete; an existing OUT is kept unless --force.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from panoscan.commands._out import emit
+from panoscan.errors import MissingDependencyError, PanoScanError
+
+NAME = "simulate"
+HELP = "simulate events from a video, an image folder or an .npy/.npz frame stack"
+
+_IMAGE_EXT = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".pgm", ".ppm", ".webp")
+_REC709 = np.array([0.2126, 0.7152, 0.0722])
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``panoscan simulate``."""
+    p.add_argument("input", metavar="INPUT", help="video file, folder of images, or .npy/.npz frame stack")
+    p.add_argument("--out", required=True, metavar="OUT", help="output: scene file (.h5) or text file (t x y p)")
+    p.add_argument("--preset", default="noisy", help="simulator preset (ideal, clean, noisy, davis346, "
+                                                     "dvxplorer; default noisy)")
+    p.add_argument("--sim-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a simulator config field (repeatable), e.g. --sim-arg cutoff_hz=100")
+    times = p.add_mutually_exclusive_group()
+    times.add_argument("--fps", type=float, help="frame rate of the input (frame k at k / fps seconds)")
+    times.add_argument("--timestamps", metavar="FILE",
+                       help="frame times in microseconds: a text file (one per line) or an .npy array")
+    p.add_argument("--sensor", metavar="NAME", help="resize the frames to this camera preset's size")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    p.add_argument("--chunk", type=int, default=64, help="frames per simulator call (default 64)")
+    p.add_argument("--force", action="store_true", help="replace an existing OUT")
+
+
+# ------------------------------------------------------------------------------------------- input
+def _to_luminance(a: np.ndarray, rgb_order: str, where: str) -> np.ndarray:
+    """One frame or stack (..., H, W[, C]) of any supported dtype -> float32 linear luminance."""
+    if a.dtype == np.uint8:
+        v = a.astype(np.float32) / 255.0
+        lin = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    elif a.dtype == np.uint16:
+        lin = a.astype(np.float32) / 65535.0
+    elif np.issubdtype(a.dtype, np.floating):
+        lin = a.astype(np.float32, copy=False)
+    else:
+        raise PanoScanError(f"{where}: unsupported pixel type {a.dtype} (expected uint8, uint16 or float)")
+    if lin.ndim >= 3 and lin.shape[-1] in (3, 4) and rgb_order:
+        w = _REC709 if rgb_order == "rgb" else _REC709[::-1]
+        lin = (lin[..., :3] @ w.astype(np.float32)).astype(np.float32)
+    return lin
+
+
+def _cv2() -> Any:
+    try:
+        import cv2
+    except ImportError:  # pragma: no cover - cv2 is a core dependency
+        raise MissingDependencyError("reading videos and images needs OpenCV: "
+                                     "pip install opencv-python-headless") from None
+    return cv2
+
+
+def _video(path: Path) -> tuple[Iterator[np.ndarray], int | None, float | None]:
+    cv2 = _cv2()
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise PanoScanError(f"{path}: not a video OpenCV can read")
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+    fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
+
+    def gen() -> Iterator[np.ndarray]:
+        try:
+            while True:
+                ok, img = cap.read()
+                if not ok:
+                    return
+                yield _to_luminance(img, "bgr" if img.ndim == 3 else "", str(path))
+        finally:
+            cap.release()
+
+    return gen(), n, fps
+
+
+def _folder(path: Path) -> tuple[Iterator[np.ndarray], int, None]:
+    files = sorted(f for f in path.iterdir() if f.suffix.lower() in _IMAGE_EXT)
+    if not files:
+        raise PanoScanError(f"{path}: no images ({', '.join(_IMAGE_EXT)}) in this folder")
+    cv2 = _cv2()
+    if any(f.suffix.lower() == ".exr" for f in files):
+        os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+
+    def gen() -> Iterator[np.ndarray]:
+        for f in files:
+            img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise PanoScanError(f"{f}: not an image OpenCV can read")
+            yield _to_luminance(img, "bgr" if img.ndim == 3 else "", str(f))
+
+    return gen(), len(files), None
+
+
+def _stack(path: Path) -> tuple[Iterator[np.ndarray], int, None]:
+    try:
+        if path.suffix.lower() == ".npz":
+            with np.load(path) as z:
+                keys = list(z.keys())
+                key = "frames" if "frames" in keys else (keys[0] if len(keys) == 1 else None)
+                if key is None:
+                    raise PanoScanError(f"{path}: holds {len(keys)} arrays ({', '.join(keys)}); "
+                                        f"name the frames 'frames'")
+                arr = z[key]
+        else:
+            arr = np.load(path, mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        raise PanoScanError(f"{path}: not a readable .npy/.npz file ({exc})") from None
+    if arr.ndim not in (3, 4) or (arr.ndim == 4 and arr.shape[-1] not in (3, 4)):
+        raise PanoScanError(f"{path}: expected frames T x H x W or T x H x W x 3, got shape {arr.shape}")
+    if arr.shape[0] < 2:
+        raise PanoScanError(f"{path}: need at least 2 frames, got {arr.shape[0]}")
+
+    def gen() -> Iterator[np.ndarray]:
+        for k in range(arr.shape[0]):
+            yield _to_luminance(np.asarray(arr[k]), "rgb", str(path))
+
+    return gen(), int(arr.shape[0]), None
+
+
+def _open_input(path: Path) -> tuple[Iterator[np.ndarray], int | None, float | None]:
+    if not path.exists():
+        raise PanoScanError(f"{path}: no such file or folder")
+    if path.is_dir():
+        return _folder(path)
+    if path.suffix.lower() in (".npy", ".npz"):
+        return _stack(path)
+    return _video(path)
+
+
+def _read_timestamps(path: Path) -> np.ndarray:
+    try:
+        t = np.load(path) if path.suffix.lower() == ".npy" else np.loadtxt(path, ndmin=1)
+    except (OSError, ValueError) as exc:
+        raise PanoScanError(f"{path}: cannot read timestamps ({exc})") from None
+    t = np.asarray(t).reshape(-1)
+    if t.size == 0 or not np.all(np.isfinite(t)) or not np.all(t == np.round(t)):
+        raise PanoScanError(f"{path}: timestamps must be integer microseconds, one per frame")
+    return t.astype(np.int64)
+
+
+# ------------------------------------------------------------------------------------------- output
+class _TextOut:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.partial = path.with_name(path.name + ".partial")
+        self._f = open(self.partial, "w")  # noqa: SIM115 - closed in close()/abort()
+
+    def write_events(self, ev: np.ndarray) -> None:
+        if len(ev):
+            cols = np.stack([ev["t"], ev["x"].astype(np.int64), ev["y"].astype(np.int64),
+                             ev["p"].astype(np.int64)], axis=1)
+            np.savetxt(self._f, cols, fmt="%d")
+
+    def close(self) -> Path:
+        self._f.close()
+        os.replace(self.partial, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        self._f.close()
+        self.partial.unlink(missing_ok=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Simulate INPUT and write OUT."""
+    from panoscan.config import apply_overrides
+    from simulator import EventSimulator, SimulatorConfig
+
+    src, out = Path(args.input), Path(args.out)
+    if out.exists() and not args.force:
+        raise PanoScanError(f"{out}: exists (use --force to replace it)")
+    if not out.parent.is_dir():
+        raise PanoScanError(f"{out}: folder {out.parent} does not exist")
+    if args.chunk < 1:
+        raise PanoScanError(f"--chunk must be >= 1, got {args.chunk}")
+    config = apply_overrides(SimulatorConfig.preset(args.preset), list(args.sim_arg))
+    frames, n_frames, video_fps = _open_input(src)
+
+    if args.timestamps:
+        times = _read_timestamps(Path(args.timestamps))
+        if n_frames is not None and times.size != n_frames:
+            raise PanoScanError(f"{args.timestamps}: {times.size} timestamps for {n_frames} frames")
+    else:
+        fps = args.fps if args.fps is not None else video_fps
+        if fps is None:
+            raise PanoScanError(f"{src}: give the frame times with --fps F or --timestamps FILE")
+        if not (fps > 0 and np.isfinite(fps)):
+            raise PanoScanError(f"--fps must be a positive number, got {fps}")
+        times = None
+
+    size = None
+    if args.sensor:
+        from panoscan.geometry import Camera
+
+        cam = Camera.preset(args.sensor)
+        size = (cam.width, cam.height)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=n_frames, unit="frame", disable=args.quiet or args.json, desc="simulate")
+    sim = writer = None
+    n_events = 0
+    k = 0
+    buf: list[np.ndarray] = []
+    try:
+        def flush() -> None:
+            nonlocal n_events
+            stack = np.stack(buf)
+            idx = np.arange(k - len(stack), k)
+            if times is not None:
+                if idx[-1] >= times.size:
+                    raise PanoScanError(f"{args.timestamps}: {times.size} timestamps, but the input has more "
+                                        f"frames")
+                t = times[idx]
+            else:
+                t = np.round(idx * (1e6 / fps)).astype(np.int64)
+            ev = sim.feed(stack, t)
+            writer.write_events(ev)
+            n_events += len(ev)
+            bar.update(len(stack))
+            buf.clear()
+
+        for frame in frames:
+            if frame.ndim != 2:
+                raise PanoScanError(f"{src}: frame {k} has shape {frame.shape}, expected a 2-D image")
+            if size is not None and (frame.shape[1], frame.shape[0]) != size:
+                cv2 = _cv2()
+                shrink = frame.shape[1] > size[0] or frame.shape[0] > size[1]
+                frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+            if sim is None:
+                h, w = frame.shape
+                sim = EventSimulator(w, h, config, seed=args.seed)
+                if out.suffix.lower() == ".h5":
+                    from panoscan.format import SceneWriter
+
+                    writer = SceneWriter(out, width=w, height=h)
+                else:
+                    writer = _TextOut(out)
+            elif frame.shape != (sim.height, sim.width):
+                raise PanoScanError(f"{src}: frame {k} is {frame.shape[1]} x {frame.shape[0]}, the first was "
+                                    f"{sim.width} x {sim.height}")
+            buf.append(frame)
+            k += 1
+            if len(buf) >= args.chunk:
+                flush()
+        if buf:
+            flush()
+        if sim is None or k < 2:
+            raise PanoScanError(f"{src}: need at least 2 frames, got {k}")
+        if times is not None and times.size != k:
+            raise PanoScanError(f"{args.timestamps}: {times.size} timestamps for {k} frames")
+        if out.suffix.lower() == ".h5":
+            writer.set_attrs(scene_id=out.stem, split="none", seed=args.seed,
+                             source={"kind": "simulate", "path": str(src)}, sensor=args.sensor or "custom",
+                             scan="none", renderer="none",
+                             simulator={"preset": args.preset, "config": config.to_dict()})
+        final = writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    finally:
+        bar.close()
+    info = {"out": str(final), "frames": k, "events": n_events, "width": sim.width, "height": sim.height,
+            "preset": args.preset, "t_last_us": int(sim.t_us or 0)}
+    emit(args, info, f"{final}: {n_events:,} events from {k} frames ({sim.width} x {sim.height}, "
+                     f"preset {args.preset})")
+    return 0

@@ -1,0 +1,76 @@
+"""Cost of one `paper`-preset scene: per-stage seconds on one core, events, bytes/event, peak memory.
+
+Runs the real pipeline (procedural world by default, dvxplorer, one full 360-degree yaw sweep at 20 deg/s,
+threshold diversity) in a child process limited to one thread, and projects the cost of 4370 scenes on this
+machine and per 100 cores. A baseline in the same run: the same scene with the synthetic source (no Mitsuba),
+which separates the panorama's cost from the scan's.
+
+    .venv/bin/python tests/perf/perf_generate.py [--source procedural|synthetic|folder:PATH] [--speed 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+CHILD = r"""
+import json, resource, sys, time
+from panoscan.execution import limit_threads
+limit_threads(1)
+from panoscan.generate import preset_config, make_scene
+args = json.loads(sys.argv[1])
+cfg = preset_config("paper", n=1, n_test=0, scan="yaw-sweep", source=args["source"],
+                    source_config=args["source_config"],
+                    scan_overrides={"speed_dps": [args["speed"], args["speed"]], "yaw_extent_deg": [360, 360]})
+t0 = time.perf_counter(); c0 = time.process_time()
+rec = make_scene(cfg, 0, args["out"])
+rec["wall_s"] = time.perf_counter() - t0
+rec["cpu_s"] = time.process_time() - c0
+rec["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps(rec))
+"""
+
+
+def run_one(source: str, source_config: dict, speed: float) -> dict:
+    """One scene in a fresh single-threaded process."""
+    with tempfile.TemporaryDirectory(prefix="perf-generate-") as tmp:
+        env = {**os.environ, "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+        arg = json.dumps({"source": source, "source_config": source_config, "speed": speed, "out": tmp})
+        out = subprocess.run([sys.executable, "-c", CHILD, arg], env=env, capture_output=True, text=True)
+        if out.returncode:
+            raise SystemExit(out.stderr[-3000:])
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    """Measure and print."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--source", default="procedural")
+    ap.add_argument("--speed", type=float, default=20.0)
+    ap.add_argument("--no-baseline", action="store_true")
+    a = ap.parse_args()
+    runs = {}
+    if not a.no_baseline:
+        runs["synthetic 2048x4096 (baseline)"] = run_one("synthetic", {"height": 2048}, a.speed)
+    runs[f"{a.source} (paper)"] = run_one(a.source, {}, a.speed)
+    for name, r in runs.items():
+        print(f"== {name}")
+        print(f"  frames {r['frames']}, events {r['events'] / 1e6:.2f} M, file {r['bytes'] / 1e6:.1f} MB "
+              f"({r['bytes'] / max(r['events'], 1):.2f} B/event), scan {r['duration_us'] / 1e6:.1f} s")
+        total = sum(r["timings"].values())
+        for k, v in sorted(r["timings"].items(), key=lambda kv: -kv[1]):
+            print(f"  {k:10s} {v:8.2f} s  {100 * v / total:5.1f} %")
+        print(f"  wall {r['wall_s']:.1f} s, cpu {r['cpu_s']:.1f} s (one thread), peak RSS {r['peak_rss_mib']:.0f} MiB")
+        per = r["wall_s"]
+        print(f"  projected 4370 scenes: {4370 * per / 3600:.1f} h on 1 core, {4370 * per / 2 / 3600:.1f} h on this "
+              f"2-core machine, {4370 * per / 100 / 3600:.2f} h per 100 cores")
+    print(json.dumps({k: {kk: v[kk] for kk in ("frames", "events", "bytes", "timings", "wall_s", "cpu_s",
+                                                "peak_rss_mib")} for k, v in runs.items()}))
+
+
+if __name__ == "__main__":
+    main()
