@@ -1,0 +1,591 @@
+"""Numba kernels of the pixel model: pure functions on flat per-pixel arrays (state arrays updated in place).
+
+Everything random after construction comes from a counter-based hash of (scene key, pixel index, counter,
+stream), never from a sequential generator, so a pixel's behaviour depends only on its own inputs: results
+are the same whatever the chunking of the frames, the number of threads or the order of the pixels.
+
+Per pixel and frame interval (t0, t1] the kernel
+
+1. converts the new frame to the photoreceptor input ``X = lin_log(I)`` and interpolates X (and I)
+   linearly in time between the two frames;
+2. low-pass filters it with the exact first-order update for a linearly varying input
+   (``L1 = X1 - (X1 - X0) (1 - e^-a) / a + (L0 - X0) e^-a``, ``a = dt / tau(I)``), in ``n`` equal sub-steps
+   when ``dt`` exceeds ``filter_substep_fraction * tau``; the filtered signal is linear within a sub-step;
+3. walks the interval event by event: the next threshold crossing of ``L(t) - ref(t)`` (both linear in t,
+   the reference drifting down with the leak), the next shot-noise candidate, and the end of a refractory
+   period, whichever comes first.
+
+Shot noise is drawn by thinning: candidates form a Poisson process at the pixel's highest possible rate
+(exponential gaps), and a candidate at time t is kept with probability ``rate(I(t)) / max rate``, I(t)
+interpolated linearly between the frames: an exact Poisson process with the intensity-dependent rate.
+
+The state is written back only where it changed: a pixel without events only stores its new signal, so
+the common case costs a few loads, one log and three stores.
+
+Events are written to per-block buffers (a block is a contiguous range of pixels, one prange iteration);
+a block whose buffer fills up stops *before* the pixel that did not fit (that pixel's state is not
+written), so the caller can grow the buffers and resume. Event times are rounded to the nearest
+microsecond and clamped into (t0, t1], so the events of one interval all come before those of the next.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from llvmlite import ir
+from numba import njit, prange, types, uint64
+from numba.extending import intrinsic
+
+__all__ = ["PRM", "FLAG_DEAD", "FLAG_HOT", "step_frame", "init_pixels", "gather_sorted", "lin_log",
+           "uniform01"]
+
+#: Indices into the float64 parameter vector handed to the kernels.
+PRM = dict(scale=0, knee=1, log_knee=2, omega0=3, substep_frac=4, max_substeps=5, shot_k=6, shot_smax=7,
+           refractory_s=8, leak_jitter=9, log_floor=10, leak_on=11, noise_on=12, inv_knee=13)
+
+FLAG_DEAD = np.uint8(1)
+FLAG_HOT = np.uint8(2)
+
+# Hash streams (one per kind of random draw).
+_S_NOISE_EXP = 1
+_S_NOISE_POL = 2
+_S_LEAK_A = 3
+_S_LEAK_B = 4
+_S_NOISE_ACCEPT = 5
+
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_G1 = np.uint64(0x9E3779B97F4A7C15)
+_G2 = np.uint64(0xD1B54A32D192ED03)
+_G3 = np.uint64(0x8CB92BA72F3D8DD7)
+_SH30 = np.uint64(30)
+_SH27 = np.uint64(27)
+_SH31 = np.uint64(31)
+_SH11 = np.uint64(11)
+_TWO_M53 = 2.0 ** -53
+
+# Fast-math flags that keep results reproducible (no reassociation: the same code gives bit-identical
+# results on every call, whatever the chunking).
+_FM = {"nsz", "arcp", "contract"}
+_INF = np.inf
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _mix(z):
+    z = (z ^ (z >> _SH30)) * _M1
+    z = (z ^ (z >> _SH27)) * _M2
+    return z ^ (z >> _SH31)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def uniform01(key, pixel, counter, stream):
+    """A uniform number in (0, 1] from the hash of (key, pixel, counter, stream)."""
+    z = _mix(key ^ (uint64(pixel) * _G1))
+    z = _mix(z ^ (uint64(counter) * _G2) ^ (uint64(stream) * _G3))
+    return (float(z >> _SH11) + 1.0) * _TWO_M53
+
+
+@intrinsic
+def _f32_bits(typingctx, x):
+    """The bits of a float32 as an int32 (a no-op bitcast)."""
+    sig = types.int32(types.float32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return sig, codegen
+
+
+@intrinsic
+def _bits_f32(typingctx, x):
+    """An int32's bits as a float32 (a no-op bitcast)."""
+    sig = types.float32(types.int32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return sig, codegen
+
+
+_LN2 = 0.6931471805599453
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _log_f32(v):
+    """Natural log of a positive normal float32, in float64 (abs. error < 2e-11); branch-free, vectorisable.
+
+    ``v = m 2^e`` with m in [sqrt(1/2), sqrt(2)); ``log m = 2 atanh(z)``, ``z = (m - 1) / (m + 1)``, by its
+    series to z^11 (|z| < 0.172). Zero and subnormals give about -88 (callers floor or replace that).
+    """
+    b = _f32_bits(v)
+    mb = (b & np.int32(0x7FFFFF)) | np.int32(0x3F800000)
+    big = np.int32(1) if mb > np.int32(0x3FB504F3) else np.int32(0)
+    mb = mb - (big << np.int32(23))
+    e = (b >> np.int32(23)) - np.int32(127) + big
+    m = np.float64(_bits_f32(mb))
+    z = (m - 1.0) / (m + 1.0)
+    z2 = z * z
+    poly = 1.0 + z2 * (1.0 / 3.0 + z2 * (1.0 / 5.0 + z2 * (1.0 / 7.0 + z2 * (1.0 / 9.0 + z2 * (1.0 / 11.0)))))
+    return e * _LN2 + 2.0 * z * poly
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def lin_log(i, knee, log_knee, log_floor):
+    """Lin-log photoreceptor input of a sensor intensity ``i >= 0`` (float64 result).
+
+    ``log(i)`` above the knee, the tangent ``log(knee) + (i - knee) / knee`` below it; ``knee == 0``: pure
+    log with ``i`` floored at ``exp(log_floor)``. (The log is of ``i`` rounded to float32.)
+    """
+    ln = _log_f32(np.float32(i))
+    if knee > 0.0:
+        return ln if i >= knee else log_knee + (i - knee) * (1.0 / knee)
+    return ln if ln > log_floor else log_floor
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _bandwidth(i, knee):
+    """Relative photoreceptor bandwidth at sensor intensity ``i``: min(1, (i + knee) / (1 + knee))."""
+    f = (i + knee) / (1.0 + knee)
+    return f if f < 1.0 else 1.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _leak_drift(key, p, ec, leak_rate, thr, jitter):
+    """Reference drift speed (log units / s) after the pixel's ``ec``-th event (0: the start)."""
+    if leak_rate <= 0.0:
+        return 0.0
+    d = leak_rate * thr
+    if jitter > 0.0:
+        u1 = uniform01(key, p, ec, _S_LEAK_A)
+        u2 = uniform01(key, p, ec, _S_LEAK_B)
+        z = math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+        d = d / math.exp(jitter * z - 0.5 * jitter * jitter)
+    return d
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _filter_coeffs(a):
+    """``(e^-a, (1 - e^-a) / a)`` for ``a >= 0``; a series below 0.5 (error < 3e-11), exp above."""
+    if a < 0.5:
+        phi = 1.0 / 3628800.0
+        phi = phi * -a + 1.0 / 362880.0
+        phi = phi * -a + 1.0 / 40320.0
+        phi = phi * -a + 1.0 / 5040.0
+        phi = phi * -a + 1.0 / 720.0
+        phi = phi * -a + 1.0 / 120.0
+        phi = phi * -a + 1.0 / 24.0
+        phi = phi * -a + 1.0 / 6.0
+        phi = phi * -a + 0.5
+        phi = phi * -a + 1.0
+        return 1.0 - a * phi, phi
+    e = math.exp(-a)
+    return e, (1.0 - e) / a
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def init_pixels(frame, t0_us, prm, key, cpos, leak_rate, noise_rate, ref_offset,
+                i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count):
+    """Initialise the state from the first frame (``frame`` flat, raw input units).
+
+    ``ref_offset`` (per pixel, in [0, 1)) places the reference ``offset * C+`` below the signal.
+    """
+    scale = prm[0]
+    knee = prm[1]
+    log_knee = prm[2]
+    log_floor = prm[10]
+    jitter = prm[9]
+    for p in range(frame.shape[0]):
+        i = frame[p] * scale
+        if not (i > 0.0):
+            i = 0.0
+        x = lin_log(i, knee, log_knee, log_floor)
+        i_prev[p] = i
+        x_prev[p] = x
+        lpf[p] = x
+        c = cpos[p]
+        ref[p] = x - ref_offset[p] * c if c < _INF else x
+        t_ref[p] = float(t0_us)
+        drift[p] = _leak_drift(key, p, 0, leak_rate[p], cpos[p], jitter)
+        refr_until[p] = float(t0_us)
+        noise_count[p] = 0
+        r = noise_rate[p]
+        if r > 0.0:
+            noise_next[p] = t0_us - math.log(uniform01(key, p, 0, _S_NOISE_EXP)) / r * 1e6
+        else:
+            noise_next[p] = _INF
+        ev_count[p] = 0
+
+
+# The first passes over a block touch few arrays each, so that LLVM vectorises them (its runtime alias
+# checks give up beyond a handful of arrays per loop).
+
+# They take views of one block and index them from 0 (numba then knows the index is not negative and
+# emits plain vector loads instead of gathers).
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _pass_linlog(frame, scale, knee, log_knee, inv_knee, log_floor, s_x1):
+    """``s_x1 = lin_log(max(frame * scale, 0))`` (same values as :func:`lin_log`)."""
+    for q in range(frame.shape[0]):
+        i = frame[q] * scale
+        i = i if i > 0.0 else 0.0
+        ln = _log_f32(np.float32(i))
+        if knee > 0.0:
+            s_x1[q] = ln if i >= knee else log_knee + (i - knee) * inv_knee
+        else:
+            s_x1[q] = ln if ln > log_floor else log_floor
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _pass_filter(frame, scale, knee, a_max, frac, i_prev, x_prev, lpf, s_x1, s_lb):
+    """One exact filter step to t1 into ``s_lb``; NaN where the pixel needs sub-steps (or a >= 0.5)."""
+    inv = 1.0 / (1.0 + knee)
+    for q in range(frame.shape[0]):
+        i1 = frame[q] * scale
+        i1 = i1 if i1 > 0.0 else 0.0
+        i0 = float(i_prev[q])
+        x0 = float(x_prev[q])
+        x1 = s_x1[q]
+        bw = (0.5 * (i0 + i1) + knee) * inv
+        bw = bw if bw < 1.0 else 1.0
+        ih = i0 if i0 > i1 else i1
+        bwh = (ih + knee) * inv
+        bwh = bwh if bwh < 1.0 else 1.0
+        a = a_max * bw
+        phi = 1.0 / 3628800.0
+        phi = phi * -a + 1.0 / 362880.0
+        phi = phi * -a + 1.0 / 40320.0
+        phi = phi * -a + 1.0 / 5040.0
+        phi = phi * -a + 1.0 / 720.0
+        phi = phi * -a + 1.0 / 120.0
+        phi = phi * -a + 1.0 / 24.0
+        phi = phi * -a + 1.0 / 6.0
+        phi = phi * -a + 0.5
+        phi = phi * -a + 1.0
+        e = 1.0 - a * phi
+        lb = x1 - (x1 - x0) * phi + (float(lpf[q]) - x0) * e
+        s_lb[q] = lb if (a_max * bwh <= frac and a < 0.5) else np.nan
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _pass_band(t1f, s_lb, ref, cpos, cneg, t_ref, drift, noise_next, s_ok, dyn):
+    """``s_ok = 1`` where the pixel has no event in the interval.
+
+    That is: the signal ``s_lb`` stays inside the threshold band at t1 (so all along, both being linear),
+    there is no noise candidate before t1, the pixel is not refractory (NaN ``ref``) and one filter step
+    suffices (NaN ``s_lb`` otherwise).
+    """
+    for q in range(s_lb.shape[0]):
+        rf = float(ref[q])
+        quiet = True
+        if dyn:
+            rf = rf - drift[q] * ((t1f - t_ref[q]) * 1e-6)
+            quiet = noise_next[q] > t1f
+        diff = s_lb[q] - rf
+        s_ok[q] = 1 if (quiet and diff < cpos[q] and diff > -cneg[q]) else 0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _pass_store(frame, scale, s_ok, s_x1, s_lb, i_prev, x_prev, lpf, filt, keep_i):
+    """Commit the new signal of the quiet pixels (the others keep their old state for the walk)."""
+    for q in range(frame.shape[0]):
+        ok = s_ok[q] != 0
+        if filt:
+            lpf[q] = np.float32(s_lb[q]) if ok else lpf[q]
+            x_prev[q] = np.float32(s_x1[q]) if ok else x_prev[q]
+        else:
+            lpf[q] = np.float32(s_x1[q]) if ok else lpf[q]
+        if keep_i:
+            i1 = frame[q] * scale
+            i_prev[q] = np.float32(i1 if i1 > 0.0 else 0.0) if ok else i_prev[q]
+
+
+@njit(parallel=True, cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def step_frame(frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
+               i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
+               block_lo, block_start, block_hi, phase, cap, buf_t, buf_pix, buf_p, block_n, s_x1, s_lb, s_ok):
+    """Advance every pixel from t0_us to t1_us (the new ``frame``, flat), writing its events.
+
+    ``ref`` is NaN while a pixel is refractory (until ``refr_until``); otherwise the reference at time t
+    (us) is ``ref - drift * (t - t_ref) * 1e-6``. ``noise_next`` is the time (us) of the next shot-noise
+    candidate, drawn at the rate ``noise_rate`` (the pixel's highest). ``x_prev`` is kept only with the
+    filter, ``i_prev`` only with the filter or noise.
+
+    Block ``b`` covers pixels ``block_lo[b]`` to ``block_hi[b]``. With ``phase[b] == 0`` it first runs the
+    vectorised passes (new signal of every pixel into the scratch ``s_*``, committed for the quiet ones) and
+    sets ``phase[b] = 1``; then it walks the other pixels from ``block_start[b]``, appending their events to
+    ``buf_*[b * cap + block_n[b] ...]``. On return ``block_start[b] == block_hi[b]`` unless the buffer
+    filled up; then ``block_start[b]`` is the first pixel not walked, and a second call (larger buffers,
+    same frame) resumes there.
+    """
+    scale = prm[0]
+    knee = prm[1]
+    log_knee = prm[2]
+    omega0 = prm[3]
+    frac = prm[4]
+    max_sub = int(prm[5])
+    shot_k = prm[6]
+    shot_smax = prm[7]
+    t_refr = prm[8]
+    jitter = prm[9]
+    log_floor = prm[10]
+    leak_on = prm[11] > 0.0
+    noise_on = prm[12] > 0.0
+    inv_knee = prm[13]
+    filt = omega0 > 0.0
+    dyn = leak_on or noise_on
+    keep_i = filt or noise_on
+    dt = (t1_us - t0_us) * 1e-6
+    a_max = dt * omega0
+    t0f = float(t0_us)
+    t1f = float(t1_us)
+    n_blocks = block_start.shape[0]
+    for b in prange(n_blocks):
+        n = block_n[b]
+        base = b * cap
+        lo = block_lo[b]
+        hi = block_hi[b]
+        if phase[b] == 0:
+            fr = frame[lo:hi]
+            sx1 = s_x1[lo:hi]
+            slb = s_lb[lo:hi]
+            sok = s_ok[lo:hi]
+            ip = i_prev[lo:hi]
+            xp = x_prev[lo:hi]
+            lp = lpf[lo:hi]
+            _pass_linlog(fr, scale, knee, log_knee, inv_knee, log_floor, sx1)
+            s_sig = sx1
+            if filt:
+                _pass_filter(fr, scale, knee, a_max, frac, ip, xp, lp, sx1, slb)
+                s_sig = slb
+            if dyn:
+                _pass_band(t1f, s_sig, ref[lo:hi], cpos[lo:hi], cneg[lo:hi], t_ref[lo:hi], drift[lo:hi],
+                           noise_next[lo:hi], sok, True)
+            else:
+                _pass_band(t1f, s_sig, ref[lo:hi], cpos[lo:hi], cneg[lo:hi], t_ref[lo:hi], drift[lo:hi],
+                           noise_next[lo:hi], sok, False)
+            if filt:
+                if keep_i:
+                    _pass_store(fr, scale, sok, sx1, slb, ip, xp, lp, True, True)
+                else:
+                    _pass_store(fr, scale, sok, sx1, slb, ip, xp, lp, True, False)
+            elif keep_i:
+                _pass_store(fr, scale, sok, sx1, slb, ip, xp, lp, False, True)
+            else:
+                _pass_store(fr, scale, sok, sx1, slb, ip, xp, lp, False, False)
+            phase[b] = 1
+        p = block_start[b]
+        while p < hi:
+            if s_ok[p]:
+                p += 1
+                continue
+            i1 = frame[p] * scale
+            if not (i1 > 0.0):
+                i1 = 0.0
+            i1s = np.float32(i1)
+            x1 = s_x1[p]
+            i0 = float(i_prev[p])
+            la = float(lpf[p])
+            x0 = float(x_prev[p]) if filt else la
+            nseg = 1
+            if filt:
+                amax = a_max * _bandwidth(max(i0, i1), knee)
+                if amax > frac:
+                    nseg = min(max_sub, int(math.ceil(amax / frac)))
+                    lb = la  # computed per segment below
+                else:
+                    e, phi = _filter_coeffs(a_max * _bandwidth(0.5 * (i0 + i1), knee))
+                    lb = x1 - (x1 - x0) * phi + (la - x0) * e
+            else:
+                lb = x1
+            rf = float(ref[p])
+            tn_abs = noise_next[p] if noise_on else _INF
+            # ---- general path
+            pend = rf != rf
+            d = float(drift[p])
+            tcur = 0.0
+            if pend:
+                ru = (refr_until[p] - t0f) * 1e-6
+            else:
+                ru = 0.0
+                if leak_on:
+                    rf = rf - d * ((t0f - t_ref[p]) * 1e-6)
+            tn = (tn_abs - t0f) * 1e-6
+            r_max = float(noise_rate[p])
+            hot = (pflags[p] & FLAG_HOT) != 0
+            cp = float(cpos[p])
+            cn = float(cneg[p])
+            nc = np.int64(noise_count[p])
+            ec = np.int64(ev_count[p])
+            xa = x0
+            lb1 = lb
+            overflow = False
+            n_pixel_start = n
+            for j in range(nseg):
+                if nseg == 1:
+                    ta = 0.0
+                    tb = dt
+                    xb = x1
+                    lb = lb1
+                else:
+                    ta = dt * j / nseg
+                    tb = dt if j == nseg - 1 else dt * (j + 1) / nseg
+                    xb = x0 + (x1 - x0) * ((j + 1) / nseg)
+                    im = i0 + (i1 - i0) * ((j + 0.5) / nseg)
+                    e, phi = _filter_coeffs((tb - ta) * omega0 * _bandwidth(im, knee))
+                    lb = xb - (xb - xa) * phi + (la - xa) * e
+                if not pend:  # bring the reference to the segment start
+                    rf -= d * (ta - tcur)
+                    tcur = ta
+                    if tn > tb:  # no crossing when the band holds at both ends
+                        diff_b = lb - rf + d * (tb - ta)
+                        if diff_b < cp and diff_b > -cn:
+                            la = lb
+                            xa = xb
+                            continue
+                elif ru > tb and tn > tb:
+                    la = lb
+                    xa = xb
+                    continue
+                sl = (lb - la) / (tb - ta)
+                while True:
+                    t_sig = _INF
+                    pol = 0
+                    if not pend:
+                        diff = la + sl * (tcur - ta) - rf
+                        g = sl + d
+                        if g > 0.0:
+                            gap = cp - diff
+                            t_sig = tcur + (gap / g if gap > 0.0 else 0.0)
+                            pol = 1
+                        elif g < 0.0:
+                            gap = -cn - diff
+                            t_sig = tcur + (gap / g if gap < 0.0 else 0.0)
+                            pol = -1
+                    elif ru <= tn and ru <= tb:
+                        # end of the refractory period: the reference takes the signal's value
+                        tcur = ru if ru > ta else ta
+                        rf = la + sl * (tcur - ta)
+                        pend = False
+                        continue
+                    is_noise = tn <= t_sig
+                    te = tn if is_noise else t_sig
+                    if te > tb:
+                        break
+                    if is_noise:
+                        nc += 1
+                        tn = te - math.log(uniform01(key, p, nc, _S_NOISE_EXP)) / r_max
+                        if pend:
+                            continue  # inside the refractory period: dropped
+                        if not hot:  # thinning: keep with probability rate(I(te)) / max rate
+                            it = i0 + (i1 - i0) * (te / dt)
+                            keep = (1.0 - (1.0 - shot_k) * _bandwidth(it, knee)) / shot_smax
+                            if uniform01(key, p, nc, _S_NOISE_ACCEPT) > keep:
+                                continue
+                        pol = 1 if uniform01(key, p, nc, _S_NOISE_POL) <= p_on[p] else -1
+                    if n >= cap:
+                        overflow = True
+                        break
+                    tu = int(round(te * 1e6))
+                    if tu < 1:
+                        tu = 1
+                    t_ev = t0_us + tu
+                    if t_ev > t1_us:
+                        t_ev = t1_us
+                    k = base + n
+                    buf_t[k] = t_ev
+                    buf_pix[k] = p
+                    buf_p[k] = pol
+                    n += 1
+                    ec += 1
+                    if t_refr > 0.0:
+                        pend = True
+                        ru = te + t_refr
+                    elif is_noise:
+                        rf = la + sl * (te - ta)
+                        tcur = te
+                    else:
+                        rf = rf - d * (te - tcur) + (cp if pol > 0 else -cn)
+                        tcur = te
+                    d = _leak_drift(key, p, ec, leak_rate[p], cp, jitter)
+                if overflow:
+                    break
+                la = lb
+                xa = xb
+            if overflow:
+                n = n_pixel_start  # drop this pixel's partial events; it is walked again on resume
+                break
+            if keep_i:
+                i_prev[p] = i1s
+            if filt:
+                x_prev[p] = x1
+            lpf[p] = lb
+            if pend:
+                ref[p] = np.nan
+                refr_until[p] = t0f + ru * 1e6
+            else:
+                ref[p] = rf
+                t_ref[p] = t0f + tcur * 1e6
+            drift[p] = d
+            if noise_on:
+                noise_next[p] = t0f + tn * 1e6
+            noise_count[p] = nc
+            ev_count[p] = ec
+            p += 1
+        block_start[b] = p
+        block_n[b] = n
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def gather_sorted(buf_t, buf_pix, buf_p, block_n, cap, t0_us, t1_us, width, npix, out):
+    """Write the blocks' events into ``out`` sorted by (t, pixel index, generation order).
+
+    The blocks hold pixels in increasing order and each pixel's events in time order, so a stable
+    counting sort on t (one bin per microsecond of the interval) gives that order; for long intervals
+    with few events a stable merge sort on the key ``(t - t0) * n_pixels + pixel`` does the same.
+    """
+    nb = block_n.shape[0]
+    total = 0
+    for b in range(nb):
+        total += block_n[b]
+    nbins = t1_us - t0_us
+    if nbins <= 4 * total + 4096:
+        counts = np.zeros(nbins + 1, np.int64)
+        for b in range(nb):
+            base = b * cap
+            for i in range(base, base + block_n[b]):
+                counts[buf_t[i] - t0_us] += 1
+        acc = 0
+        for k in range(nbins + 1):
+            c = counts[k]
+            counts[k] = acc
+            acc += c
+        for b in range(nb):
+            base = b * cap
+            for i in range(base, base + block_n[b]):
+                slot = buf_t[i] - t0_us
+                j = counts[slot]
+                counts[slot] = j + 1
+                pix = buf_pix[i]
+                out[j].x = pix % width
+                out[j].y = pix // width
+                out[j].t = buf_t[i]
+                out[j].p = buf_p[i]
+    else:
+        keys = np.empty(total, np.int64)
+        src = np.empty(total, np.int64)
+        m = 0
+        for b in range(nb):
+            base = b * cap
+            for i in range(base, base + block_n[b]):
+                keys[m] = (buf_t[i] - t0_us) * npix + buf_pix[i]
+                src[m] = i
+                m += 1
+        order = np.argsort(keys, kind="mergesort")
+        for j in range(total):
+            i = src[order[j]]
+            pix = buf_pix[i]
+            out[j].x = pix % width
+            out[j].y = pix // width
+            out[j].t = buf_t[i]
+            out[j].p = buf_p[i]

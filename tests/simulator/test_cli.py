@@ -1,0 +1,94 @@
+"""``panoscan simulate`` on tiny inputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from panoscan.cli import main
+from panoscan.format import Scene
+from simulator import SimulatorConfig, simulate
+
+
+def _stack(rng, n=12, h=12, w=16):
+    base = rng.random((h, w + n)) * 0.8 + 0.1
+    return np.stack([base[:, k:k + w] for k in range(n)]).astype(np.float32)
+
+
+def test_simulate_npy_to_h5_and_txt(tmp_path, rng, capsys):
+    frames = _stack(rng)
+    np.save(tmp_path / "f.npy", frames)
+    h5 = tmp_path / "out.h5"
+    assert main(["simulate", str(tmp_path / "f.npy"), "--out", str(h5), "--fps", "1000", "--preset", "clean",
+                 "--seed", "3", "--chunk", "5", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    expect = simulate(frames, np.arange(12) * 1000, SimulatorConfig.preset("clean"), seed=3)
+    assert info["events"] == len(expect) > 100
+    with Scene(h5) as sc:
+        ev = sc.events()
+        assert (sc.width, sc.height) == (16, 12)
+        assert np.array_equal(ev, expect)
+        assert sc.attrs["simulator"]["preset"] == "clean"
+        assert sc.attrs["simulator"]["config"]["threshold_sigma"] == 0.02
+
+    txt = tmp_path / "out.txt"
+    assert main(["simulate", str(tmp_path / "f.npy"), "--out", str(txt), "--fps", "1000", "--preset", "clean",
+                 "--seed", "3", "-q"]) == 0
+    rows = np.loadtxt(txt, dtype=np.int64)
+    assert np.array_equal(rows, np.stack([expect["t"], expect["x"], expect["y"], expect["p"]], axis=1))
+
+
+def test_simulate_uint8_rgb_npz_timestamps_and_sensor(tmp_path, rng):
+    frames = (_stack(rng, n=6, h=26, w=35) * 255).astype(np.uint8)
+    rgb = np.repeat(frames[..., None], 3, axis=-1)
+    np.savez(tmp_path / "f.npz", frames=rgb)
+    ts = tmp_path / "t.txt"
+    np.savetxt(ts, np.array([0, 900, 2000, 2900, 4100, 5000]), fmt="%d")
+    out = tmp_path / "o.h5"
+    assert main(["simulate", str(tmp_path / "f.npz"), "--out", str(out), "--timestamps", str(ts),
+                 "--sensor", "dvs128", "--sim-arg", "cutoff_hz=0", "-q"]) == 0
+    with Scene(out) as sc:
+        assert (sc.width, sc.height) == (128, 128)
+        ev = sc.events()
+        assert len(ev) > 0 and ev["t"].max() <= 5000 and sc.attrs["simulator"]["config"]["cutoff_hz"] == 0
+
+
+def test_simulate_image_folder(tmp_path, rng):
+    import cv2
+
+    frames = (_stack(rng, n=5) * 255).astype(np.uint8)
+    (tmp_path / "imgs").mkdir()
+    for k, f in enumerate(frames):
+        cv2.imwrite(str(tmp_path / "imgs" / f"{k:03d}.png"), f)
+    out = tmp_path / "o.txt"
+    assert main(["simulate", str(tmp_path / "imgs"), "--out", str(out), "--fps", "500", "-q"]) == 0
+    assert np.loadtxt(out, ndmin=2).shape[1] == 4
+
+
+@pytest.mark.parametrize("make,args,message", [
+    (lambda p: None, ["--fps", "100"], "no such file"),
+    (lambda p: np.save(p, np.zeros((4, 5), np.float32)), ["--fps", "100"], "expected frames"),
+    (lambda p: np.save(p, np.ones((3, 4, 5), np.float32)), [], "--fps F or --timestamps"),
+    (lambda p: np.save(p, np.ones((3, 4, 5), np.int32)), ["--fps", "10"], "unsupported pixel type"),
+    (lambda p: np.save(p, np.full((3, 4, 5), np.nan, np.float32)), ["--fps", "10"], "NaN"),
+    (lambda p: np.save(p, np.ones((3, 4, 5), np.float32)), ["--fps", "10", "--preset", "bogus"], "unknown"),
+])
+def test_simulate_bad_input_is_one_clear_error(tmp_path, capsys, make, args, message):
+    src = tmp_path / "f.npy"
+    make(src)
+    out = tmp_path / "o.h5"
+    assert main(["simulate", str(src), "--out", str(out), *args]) == 1
+    last = capsys.readouterr().err.strip().splitlines()[-1]  # (after the progress bar, if any)
+    assert last.startswith("panoscan simulate: error: ") and message in last
+    assert not out.exists() and not list(tmp_path.glob("*.partial"))
+
+
+def test_simulate_keeps_existing_output(tmp_path, capsys):
+    np.save(tmp_path / "f.npy", np.ones((3, 4, 5), np.float32))
+    out = tmp_path / "o.txt"
+    out.write_text("keep me")
+    assert main(["simulate", str(tmp_path / "f.npy"), "--out", str(out), "--fps", "10"]) == 1
+    assert "exists" in capsys.readouterr().err and out.read_text() == "keep me"
+    assert main(["simulate", str(tmp_path / "f.npy"), "--out", str(out), "--fps", "10", "--force", "-q"]) == 0
