@@ -24,8 +24,8 @@ def distribution(values: list[float]) -> dict[str, float]:
 def _fmt(x: float) -> str:
     if abs(x) >= 1e6:
         return f"{x / 1e6:.2f} M"
-    if abs(x) >= 1e4:
-        return f"{x / 1e3:.1f} k"
+    if abs(x) >= 1e3:
+        return f"{x / 1e3:.3g} k"
     return f"{x:.3g}"
 
 
@@ -86,7 +86,7 @@ def card_text(manifest: dict[str, Any], *, command: str | None = None, disk_byte
         "",
         f"Disk: {(disk_bytes or 0) / 1e9:.3f} GB. Generation wall time over {len(runs)} run(s): {seconds:.1f} s.",
         "",
-        "| stage | total core-seconds | per scene |",
+        "| stage | seconds, all scenes | seconds per scene |",
         "|---|---|---|",
         *[f"| {k} | {v:.1f} | {v / max(len(recs), 1):.2f} |" for k, v in sorted(stage_totals.items())],
         "",

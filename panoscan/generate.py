@@ -272,14 +272,13 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
             t_chunk = times[start:start + int(cfg.chunk_frames)]
             frames = renderer.render(scaled, camera, traj.rotations(t_chunk))
             t0 = stages.add("render", t0)
-            for frame, t in zip(frames, t_chunk):
-                ev = sim.feed(frame, int(t))
-                t0 = stages.add("simulate", t0)
-                if len(ev):
-                    writer.write_events(ev)
-                    n_events += len(ev)
-                    n_pos += int(np.count_nonzero(ev["p"] > 0))
-                    t0 = stages.add("write", t0)
+            ev = sim.feed(frames, t_chunk)
+            t0 = stages.add("simulate", t0)
+            if len(ev):
+                writer.write_events(ev)
+                n_events += len(ev)
+                n_pos += int(np.count_nonzero(ev["p"] > 0))
+                t0 = stages.add("write", t0)
             if cfg.store_frames:
                 writer.append_frames((frames * np.float32(float(pano.y_white) / cfg.white_level)).astype(np.float32), t_chunk)
                 t0 = stages.add("write", t0)

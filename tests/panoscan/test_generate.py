@@ -214,3 +214,88 @@ def test_inspect_scene_writes_a_contact_sheet(tiny_dataset, tmp_path, capsys):
     with h5py.File(tiny_dataset / "scenes" / f"{scene_id(0)}.h5", "r") as f:
         assert facts["events"] == f["events/t"].shape[0]
         assert abs(facts["coverage"] - f["gt/mask"][...].mean()) < 1e-9
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _start(out: Path, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "panoscan", "generate", "--out", str(out), "--preset", "tiny", "--quiet", *extra]
+    return subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_scenes(out: Path, k: int, proc: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline and len(list((out / "scenes").glob("*.h5"))) < k and proc.poll() is None:
+        time.sleep(0.05)
+
+
+def test_ctrl_c_keeps_completed_scenes_and_leaves_no_partial(tmp_path):
+    out = tmp_path / "ds"
+    proc = _start(out, "--n", "8")
+    _wait_for_scenes(out, 2, proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    manifest = json.loads((out / "manifest.json").read_text())
+    files = sorted(p.name for p in (out / "scenes").iterdir())
+    assert all(f.endswith(".h5") for f in files), files  # no partial file left behind
+    complete = sorted(s for s, r in manifest["scenes"].items() if r["status"] == "complete")
+    assert [f"{s}.h5" for s in complete] == files  # every file on disk is in the manifest, and only those
+    assert 2 <= len(files) < 8
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "8", "--quiet"]) == 0
+
+
+def test_killed_worker_is_recorded_and_the_rerun_completes(tmp_path):
+    out = tmp_path / "ds"
+    proc = _start(out, "--n", "10", "--workers", "2")
+    _wait_for_scenes(out, 1, proc)
+    workers = []
+    deadline = time.time() + 30
+    while time.time() < deadline and not workers:
+        # the pool's workers are the children running the spawn main (not the resource tracker)
+        workers = [c for c in _children(proc.pid)
+                   if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+        time.sleep(0.05)
+    assert workers, "no pool worker found"
+    os.kill(workers[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    manifest = json.loads((out / "manifest.json").read_text())
+    failed = [r for r in manifest["scenes"].values() if r["status"] == "failed"]
+    assert failed and all("worker process died" in r["error"] for r in failed)
+    files = sorted(p.name for p in (out / "scenes").iterdir())
+    assert all(f.endswith(".h5") for f in files)
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "10", "--quiet"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert all(r["status"] == "complete" for r in manifest["scenes"].values()) and len(manifest["scenes"]) == 10
+
+
+def test_dry_run_estimates_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "100", "--dry-run", "--json",
+                 "--workers", "2"]) == 0
+    est = json.loads(capsys.readouterr().out)
+    assert est["n"] == 100 and est["parallel_tasks"] == 2
+    assert est["seconds_per_scene"] > 0 and est["bytes_per_scene"] > 1000
+    assert est["estimated_seconds"] == pytest.approx(est["seconds_per_scene"] * 100 / 2)
+    assert 150 < est["frames_per_scene_mean"] < 400  # 1 s scans at >= 200 frames/s
+    assert not out.exists() or not list(out.rglob("*.h5"))
+
+
+def test_profile_prints_stage_table(tmp_path, capsys):
+    assert main(["generate", "--out", str(tmp_path / "ds"), "--preset", "tiny", "--n", "2", "--profile"]) == 0
+    text = capsys.readouterr().out
+    for stage in ("render", "simulate", "write", "gt", "source"):
+        assert stage in text
+    assert "per-stage cost" in text
