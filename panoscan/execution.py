@@ -147,8 +147,9 @@ def _run_dask(fn: Callable[[Any], Any], items: list[Any], scheduler: str) -> Ite
     else:
         try:
             client = Client(scheduler, timeout=30)
-        except OSError as exc:
-            raise PanoScanError(f"cannot reach the Dask scheduler at {scheduler!r}: {exc}") from exc
+        except (OSError, ValueError, TypeError) as exc:
+            raise PanoScanError(f"cannot reach the Dask scheduler at {scheduler!r} (expected an address such as "
+                                f"tcp://host:8786, or local:K): {exc}") from exc
         n_threads = 1
     try:
         client.run(_init_worker, n_threads)

@@ -518,7 +518,8 @@ class SceneWriter:
             self._f["events"].create_dataset("ms_to_idx", data=ms, chunks=(max(1, min(len(ms), 1 << 16)),),
                                              maxshape=(None,), **_SMALL)
             attrs = dict(self._attrs)
-            attrs.update(provenance())
+            # the machine is not part of a scene: a scene is the same whichever node of a cluster made it
+            attrs.update({k: v for k, v in provenance().items() if k != "machine"})
             json_keys = []
             for k, v in attrs.items():
                 val, is_json = _encode_attr(k, v)
@@ -899,8 +900,12 @@ def validate(path: str | os.PathLike[str]) -> list[Problem]:
         rep.section("attrs", _check_attrs, rep, f)
         size = rep.section("/calibration", _check_calibration, rep, f)
         span = rep.section("/events", _check_events, rep, f, size)
-        rep.section("/trajectory", _check_trajectory, rep, f, span)
-        rep.section("/gt", _check_gt, rep, f)
+        # `panoscan simulate` writes events-only files (content = "events"): no trajectory or GT to check
+        events_only = _plain(f.attrs.get("content", "scene")) == "events"
+        if not (events_only and "trajectory" not in f):
+            rep.section("/trajectory", _check_trajectory, rep, f, span)
+        if not (events_only and "gt" not in f):
+            rep.section("/gt", _check_gt, rep, f)
         rep.section("/frames", _check_frames, rep, f, size)
     finally:
         f.close()

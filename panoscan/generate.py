@@ -92,6 +92,8 @@ class GenerateConfig:
     def __post_init__(self) -> None:
         if int(self.n) < 1:
             raise PanoScanError(f"--n must be >= 1, got {self.n}")
+        if not 0 <= int(self.seed) < 2**63:
+            raise PanoScanError(f"--seed must be an integer in [0, 2^63), got {self.seed}")
         if not 0 <= int(self.n_test) <= int(self.n):
             raise PanoScanError(f"--test must be in [0, n={self.n}], got {self.n_test}")
         if not 0.0 <= float(self.val_fraction) < 1.0:
@@ -212,6 +214,26 @@ class _Stages:
         now = time.perf_counter()
         self.seconds[name] = self.seconds.get(name, 0.0) + now - t0
         return now
+
+
+def preflight(cfg: GenerateConfig) -> None:
+    """Resolve every named part of a config (sensor, scan, renderer, source, simulator) before any work.
+
+    A typo then fails once, with the known names, instead of once per scene.
+    """
+    from panoscan.trajectories import sample_scan
+    from renderers import create as create_renderer
+    from renderers.sources import open_source
+
+    resolve_sensor(cfg.sensor)
+    sample_scan(cfg.scan, np.random.default_rng(0), rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
+    simulator_config(cfg, np.random.default_rng(0))
+    _cached(f"renderer:{cfg.renderer}:{json.dumps(cfg.renderer_config, sort_keys=True)}",
+            lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
+    source = _cached(f"source:{cfg.source}:{json.dumps(cfg.source_config, sort_keys=True)}",
+                     lambda: open_source(cfg.source, **cfg.source_config))
+    if len(source) == 0:
+        raise PanoScanError(f"scene source {cfg.source!r} has no panoramas")
 
 
 def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str], *,
@@ -400,14 +422,23 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
 
     executor = executor or Executor()
     out = Path(out_dir)
-    (out / "scenes").mkdir(parents=True, exist_ok=True)
-    (out / "splits").mkdir(exist_ok=True)
     manifest = load_manifest(out)
     chash = config_hash(cfg)
-    if manifest is not None and manifest.get("config_hash") != chash:
-        raise PanoScanError(
-            f"{out} holds a dataset made with another config (hash {manifest.get('config_hash')} != {chash}); "
-            "use the same options to resume, or a new --out")
+    if manifest is not None:
+        complete = [r for r in manifest.get("scenes", {}).values() if r.get("status") == "complete"]
+        if manifest.get("config_hash") != chash and complete:
+            raise PanoScanError(
+                f"{out} holds {len(complete)} scenes made with another config (hash {manifest.get('config_hash')}"
+                f" != {chash}); use the same options to resume, or a new --out")
+        if manifest.get("config_hash") != chash:
+            manifest = None  # nothing complete was made with the old config: start anew
+        beyond = sorted(r["scene_id"] for r in complete if int(r.get("index", 0)) >= cfg.n)
+        if manifest is not None and beyond:
+            raise PanoScanError(f"{out} already holds {len(beyond)} scenes beyond --n {cfg.n} (e.g. {beyond[0]}); "
+                                f"use --n >= {max(int(r['index']) for r in complete) + 1}, or a new --out")
+    preflight(cfg)
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    (out / "splits").mkdir(exist_ok=True)
     records: dict[str, Any] = dict((manifest or {}).get("scenes", {}))
     for partial in (out / "scenes").glob("*.partial*"):
         partial.unlink()
@@ -425,7 +456,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
             path.unlink()
         todo.append(index)
     for sid in [s for s in records if int(records[s].get("index", 0)) >= cfg.n]:
-        records.pop(sid)  # a smaller --n than before: those scenes are not part of this dataset
+        records.pop(sid)  # failed records beyond a smaller --n: not part of this dataset
 
     started = time.perf_counter()
     created = (manifest or {}).get("created") or provenance()["created"]

@@ -13,20 +13,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["scene_contact_sheet", "trajectory_angles"]
-
-
-def trajectory_angles(q: np.ndarray) -> dict[str, np.ndarray]:
-    """Yaw (unwrapped), pitch (optical axis elevation, up positive) and roll of camera-to-world quaternions, deg."""
-    from panoscan.geometry import quat_to_matrix
-
-    R = quat_to_matrix(np.asarray(q, dtype=np.float64))
-    z = R[..., :, 2]
-    x = R[..., :, 0]
-    yaw = np.unwrap(np.arctan2(z[..., 0], z[..., 2]))
-    pitch = -np.arcsin(np.clip(z[..., 1], -1, 1))
-    roll = np.arcsin(np.clip(x[..., 1], -1, 1))
-    return {"yaw": np.rad2deg(yaw), "pitch": np.rad2deg(pitch), "roll": np.rad2deg(roll)}
+__all__ = ["scene_contact_sheet"]
 
 
 def _to_u8(img: np.ndarray) -> np.ndarray:
@@ -91,7 +78,7 @@ def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str
     from panoscan.geometry import event_map
 
     path = Path(path)
-    out = Path(out) if out is not None else path.with_suffix(".png")
+    out = Path(out) if out is not None else Path.cwd() / f"{path.stem}.png"  # never into the dataset folder
     with Scene(path) as sc:
         luma = np.asarray(sc.gt_luma, dtype=np.float32)
         mask = np.asarray(sc.gt_mask)
@@ -131,6 +118,8 @@ def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str
         tiles = [np.vstack([t, np.zeros((hmax - t.shape[0], t.shape[1], 3), np.uint8)]) for t in tiles]
         row = np.hstack(tiles)
         panels.append(np.hstack([row, np.zeros((row.shape[0], width - row.shape[1], 3), np.uint8)]))
+    from panoscan.trajectories import trajectory_angles
+
     ang = trajectory_angles(q)
     panels.append(_label(_plot((t_us - t_us[0]) / 1e6, ang, width, 220),
                          f"trajectory: {attrs.get('scan', {}).get('preset', '?') if isinstance(attrs.get('scan'), dict) else attrs.get('scan')}"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import functools
+import os
 import platform
 import subprocess
 from importlib import metadata
@@ -45,7 +46,17 @@ def versions() -> dict[str, str]:
 
 
 def utc_now() -> str:
-    """The current time, ISO 8601 in UTC, to the second."""
+    """The current time, ISO 8601 in UTC, to the second.
+
+    When ``SOURCE_DATE_EPOCH`` is set (the reproducible-builds convention), that time is used instead, so
+    artifacts made from the same inputs are byte-identical across runs.
+    """
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    if epoch:
+        try:
+            return _dt.datetime.fromtimestamp(int(epoch), _dt.timezone.utc).isoformat()
+        except ValueError:
+            pass
     return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
 
 

@@ -39,7 +39,7 @@ from panoscan.geometry.rotations import (
 )
 
 __all__ = ["Trajectory", "SCAN_PRESETS", "YawSweepConfig", "YawPitchRowsConfig", "HandheldConfig", "MixedConfig",
-           "scan_config", "sample_scan", "trajectory_from_angles"]
+           "scan_config", "sample_scan", "trajectory_from_angles", "trajectory_angles"]
 
 Range = tuple[float, float]
 
@@ -496,3 +496,18 @@ def sample_scan(preset: str, rng: np.random.Generator, *, rate_hz: float = 1000.
         params["mixed"] = via
     return trajectory_from_angles(t_us, prof["yaw"], prof["pitch"], prof["roll"], prof["yaw_rate"],
                                   prof["pitch_rate"], prof["roll_rate"], preset, params)
+
+
+def trajectory_angles(q: np.ndarray) -> dict[str, np.ndarray]:
+    """Yaw (unwrapped), pitch and roll in degrees of camera-to-world quaternions (the presets' sign convention).
+
+    Yaw is the optical axis's longitude, pitch its elevation (positive looking up), roll the tilt of the camera's
+    x axis (positive when it points below the horizon).
+    """
+    R = quat_to_matrix(np.asarray(q, dtype=np.float64))
+    z = R[..., :, 2]
+    x = R[..., :, 0]
+    yaw = np.unwrap(np.arctan2(z[..., 0], z[..., 2]))
+    pitch = -np.arcsin(np.clip(z[..., 1], -1, 1))
+    roll = np.arcsin(np.clip(x[..., 1], -1, 1))
+    return {"yaw": np.rad2deg(yaw), "pitch": np.rad2deg(pitch), "roll": np.rad2deg(roll)}

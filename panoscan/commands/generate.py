@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import tempfile
 import time
 
@@ -115,11 +116,11 @@ def run(args: argparse.Namespace) -> int:
     lines = [f"done {len(report.done)}, kept {len(report.skipped)} complete, failed {len(report.failed)} "
              f"in {report.seconds:.1f} s; splits {report.manifest['counts']}",
              f"dataset: {report.out_dir} (manifest.json, DATASET.md, splits/, scenes/)"]
-    for sid, err in sorted(report.failed.items()):
-        lines.append(f"FAILED {sid}: {err}")
     if args.profile and recs:
         lines.append(_profile_table(recs))
     emit(args, data, "\n".join(lines))
+    for sid, err in sorted(report.failed.items()):  # errors are printed even with --quiet / --json
+        print(f"FAILED {sid}: {err}", file=sys.stderr)
     return 0 if report.ok else 1
 
 
@@ -184,9 +185,25 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
     text = "\n".join([
         f"calibrated on scene 0 ({rec_b['frames']} and {rec_a['frames']} of its {full} frames) in {calib_s:.1f} s",
         f"per scene: {mean_frames:.0f} frames x {s_frame * 1e3:.2f} ms + {s_fixed:.2f} s fixed = "
-        f"{per_scene_s:.1f} s of one process, {per_scene_b / 1e6:.1f} MB",
-        f"estimate for {cfg.n} scenes on {k} parallel task(s): {total_s / 3600:.2f} h, "
-        f"{per_scene_b * cfg.n / 1e9:.2f} GB (assumes the tasks scale linearly with cores)",
+        f"{per_scene_s:.1f} s of one process, {_size(per_scene_b)}",
+        f"estimate for {cfg.n} scenes on {k} parallel task(s): {_duration(total_s)}, "
+        f"{_size(per_scene_b * cfg.n)} (calibrated with all of this machine's threads in one process; "
+        "parallel tasks share cores, so treat it as a lower bound)",
     ])
     emit(args, data, text)
     return 0
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.1f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _size(n_bytes: float) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n_bytes >= scale:
+            return f"{n_bytes / scale:.2f} {unit}"
+    return f"{n_bytes:.0f} B"

@@ -31,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _trajectory(sc: Any) -> dict[str, Any] | None:
     from panoscan.errors import FormatError
-    from panoscan.geometry import quat_conjugate, quat_multiply, quat_normalize, quat_to_matrix
+    from panoscan.geometry import quat_conjugate, quat_multiply, quat_normalize
 
     try:
         t, q = sc.trajectory
@@ -45,9 +45,10 @@ def _trajectory(sc: Any) -> dict[str, Any] | None:
         ang = 2.0 * np.arctan2(np.linalg.norm(rel[:, 1:], axis=1), np.abs(rel[:, 0]))
         dt = np.diff(t).astype(np.float64) * 1e-6
         speed = np.degrees(ang / dt)
-        z = quat_to_matrix(q)[:, :, 2]  # optical axis in the world frame
-        yaw = np.degrees(np.unwrap(np.arctan2(z[:, 0], z[:, 2])))
-        pitch = np.degrees(np.arcsin(np.clip(z[:, 1], -1, 1)))
+        from panoscan.trajectories import trajectory_angles
+
+        angles = trajectory_angles(q)  # pitch positive looking up, as the scan presets draw it
+        yaw, pitch = angles["yaw"], angles["pitch"]
         out.update({
             "rate_hz": (t.size - 1) / max(1e-12, out["duration_s"]),
             "rotation_deg": float(np.degrees(ang.sum())),

@@ -23,11 +23,12 @@ HELP = "contact sheet of a scene source's panoramas (--source), or inspect a sce
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``panoscan inspect``."""
     p.add_argument("path", nargs="?", default=None, metavar="SCENE.h5",
-                   help="a scene file: write its contact sheet (default next to it, SCENE.png)")
+                   help="a scene file: write its contact sheet (default ./SCENE.png)")
     p.add_argument("--source", default=None, metavar="SPEC",
                    help="a scene source: 'procedural' or NAME[:ARG] of the scenes registry")
     p.add_argument("--n", type=int, default=16, help="number of panoramas (indices 0..N-1)")
-    p.add_argument("--seed", type=int, default=0, help="seed passed to every panorama(index, seed)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="global seed: panorama i is the one `panoscan generate --seed S` makes for scene i")
     p.add_argument("--out", default=None, metavar="PNG",
                    help="where to write the sheet (default: contact_sheet.png, or SCENE.png for a scene file)")
     p.add_argument("--height", type=int, default=256,
@@ -78,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from panoscan.contact_sheet import make_grid, write_png
+    from panoscan.generate import scene_seeds
     from renderers.color import srgb_encode
     from renderers.sources import open_source
 
@@ -97,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         bar = tqdm(total=n, desc="panoramas", unit="pano")
     for i in range(n):
         t0 = time.perf_counter()
-        pano = source.panorama(i, args.seed)  # type: ignore[attr-defined]
+        pano = source.panorama(i, scene_seeds(args.seed, i)["source"])  # type: ignore[attr-defined]
         dt = time.perf_counter() - t0
         lin = pano.rgb if pano.rgb is not None else pano.luminance
         disp = srgb_encode(np.clip(np.asarray(lin, np.float64) / max(pano.y_white, 1e-12), 0.0, 1.0))

@@ -7,6 +7,7 @@ a one-line description); a plugin whose module fails to import is listed with th
 from __future__ import annotations
 
 import argparse
+import math
 
 from panoscan import registry
 from panoscan.commands._out import emit, table
@@ -33,22 +34,42 @@ def _describe(group: str, name: str) -> dict:
     if group == "methods":
         info["uses_gt_poses"] = bool(getattr(obj, "uses_gt_poses", False))
     if group == "metrics":
-        for key in ("higher_is_better", "range", "kind"):
+        for key in ("higher_is_better", "range", "kind", "unit"):
             if hasattr(obj, key):
                 val = getattr(obj, key)
-                info[key] = list(val) if isinstance(val, tuple) else val
+                info[key] = [_finite_or_none(v) for v in val] if isinstance(val, tuple) else val
+    info["summary"] = info["summary"].replace("``", "`")
     return info
+
+
+def _finite_or_none(v: object) -> object:
+    """JSON has no Infinity: an unbounded end of a range is null."""
+    return v if not isinstance(v, float) or math.isfinite(v) else None
+
+
+def _range_text(r: list | None) -> str:
+    if not r:
+        return "-"
+    lo, hi = (("-inf" if i == 0 else "inf") if v is None else f"{v:g}" for i, v in enumerate(r))
+    return f"[{lo}, {hi}]"
 
 
 def run(args: argparse.Namespace) -> int:
     """List one registry group."""
     items = [_describe(args.group, n) for n in registry.names(args.group)]
-    header = ["name", "requires"] + (["gt poses"] if args.group == "methods" else []) + ["summary"]
+    header = ["name", "requires"] + (["gt poses"] if args.group == "methods" else [])
+    if args.group == "metrics":
+        header += ["kind", "better", "range"]
+    header.append("summary")
     rows = []
     for it in items:
         row = [it["name"], ",".join(it.get("requires", [])) or "-"]
         if args.group == "methods":
             row.append("yes" if it.get("uses_gt_poses") else "no")
+        if args.group == "metrics":
+            better = it.get("higher_is_better")
+            row += [it.get("kind", "-"), "-" if better is None else ("higher" if better else "lower"),
+                    _range_text(it.get("range"))]
         row.append(it.get("error") or it.get("summary", ""))
         rows.append(row)
     emit(args, items, table(rows, header) if rows else f"no {args.group} registered")

@@ -245,7 +245,10 @@ def run(args: argparse.Namespace) -> int:
                 t = times[idx]
             else:
                 t = np.round(idx * (1e6 / fps)).astype(np.int64)
-            ev = sim.feed(stack, t)
+            try:
+                ev = sim.feed(stack, t)
+            except PanoScanError as exc:
+                raise PanoScanError(f"{src}: frames {int(idx[0])}-{int(idx[-1])}: {exc}") from None
             writer.write_events(ev)
             n_events += len(ev)
             bar.update(len(stack))
@@ -281,8 +284,18 @@ def run(args: argparse.Namespace) -> int:
         if times is not None and times.size != k:
             raise PanoScanError(f"{args.timestamps}: {times.size} timestamps for {k} frames")
         if out.suffix.lower() == ".h5":
-            writer.set_attrs(scene_id=out.stem, split="none", seed=args.seed,
-                             source={"kind": "simulate", "path": str(src)}, sensor=args.sensor or "custom",
+            from panoscan.geometry import Camera
+
+            if args.sensor:
+                camera, calib = Camera.preset(args.sensor), f"preset {args.sensor}"
+            else:  # the input carries no optics: a nominal pinhole, said so in the file
+                camera, calib = Camera.pinhole(sim.width, sim.height, NOMINAL_HFOV_DEG), (
+                    f"nominal pinhole, {NOMINAL_HFOV_DEG:g} deg horizontal FoV (pass --sensor for a preset)")
+            writer.write_calibration(camera)
+            writer.set_attrs(scene_id=out.stem, split="none", seed=args.seed, content="events",
+                             source={"kind": "simulate", "id": src.name, "path": str(src),
+                                     "sha256": _input_sha256(src)},
+                             sensor=args.sensor or "custom", calibration_source=calib,
                              scan="none", renderer="none",
                              simulator={"preset": args.preset, "config": config.to_dict()})
         final = writer.close()
@@ -297,3 +310,22 @@ def run(args: argparse.Namespace) -> int:
     emit(args, info, f"{final}: {n_events:,} events from {k} frames ({sim.width} x {sim.height}, "
                      f"preset {args.preset})")
     return 0
+
+
+#: Horizontal field of view of the nominal pinhole written when the input has no calibration.
+NOMINAL_HFOV_DEG = 60.0
+
+
+def _input_sha256(src: Path) -> str:
+    """sha256 of the input: the file's bytes, or, for a folder, of its sorted file names and bytes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    files = sorted(p for p in src.iterdir() if p.is_file()) if src.is_dir() else [src]
+    for f in files:
+        if src.is_dir():
+            h.update(f.name.encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()

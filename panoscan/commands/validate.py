@@ -77,8 +77,12 @@ def _dataset(folder: Path, checksum: bool) -> tuple[list[Any], int]:
             try:
                 with Scene(path) as sc:
                     got = sc.attrs.get("scene_id")
+                    got_split = sc.attrs.get("split")
                 if got is not None and got != sid:
                     problems.append(Problem(str(path), "attrs/scene_id", f"{got!r}, manifest.json says {sid!r}"))
+                if rec.get("split") is not None and got_split != rec.get("split"):
+                    problems.append(Problem(str(path), "attrs/split",
+                                            f"{got_split!r}, manifest.json says {rec.get('split')!r}"))
             except Exception:  # noqa: BLE001 - validate() has reported why the file is unreadable
                 pass
     loose = sorted(scene_dir.glob("*.h5")) if scene_dir.is_dir() else []
@@ -92,15 +96,21 @@ def _dataset(folder: Path, checksum: bool) -> tuple[list[Any], int]:
                 n += 1
                 problems += validate(path)
     split_dir = folder / "splits"
+    in_splits: set[str] = set()
     if records and split_dir.is_dir():
         for sp in sorted(split_dir.glob("*.txt")):
             for line_no, sid in enumerate(sp.read_text().split(), 1):
+                in_splits.add(sid)
                 rec = records.get(sid)
                 if rec is None:
                     problems.append(Problem(str(sp), f"line {line_no}", f"{sid!r} is not in manifest.json"))
                 elif isinstance(rec, dict) and rec.get("split") not in (None, sp.stem):
                     problems.append(Problem(str(sp), f"line {line_no}",
                                             f"{sid!r} is in split {rec.get('split')!r} in manifest.json"))
+    if records:
+        for sid, rec in sorted(records.items()):
+            if isinstance(rec, dict) and rec.get("status") == "complete" and sid not in in_splits:
+                problems.append(Problem(str(split_dir), sid, "complete scene is in no split file"))
     return problems, n
 
 

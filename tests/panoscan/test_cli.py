@@ -22,7 +22,11 @@ def test_no_command_prints_help(capsys):
 @pytest.mark.parametrize("group", ["methods", "renderers", "scenes", "metrics"])
 def test_ls_json_is_a_list(group, capsys):
     assert main(["ls", group, "--json"]) == 0
-    data = json.loads(capsys.readouterr().out)
+
+    def no_constants(name):
+        raise ValueError(f"not JSON: {name}")
+
+    data = json.loads(capsys.readouterr().out, parse_constant=no_constants)
     assert isinstance(data, list)
     for item in data:
         assert {"name", "target"} <= set(item)
@@ -65,3 +69,11 @@ def test_each_subcommand_help_is_light():
         )
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
         assert out.strip() == "[]", (name, out)
+
+
+def test_ls_metrics_shows_direction_and_range(capsys):
+    assert main(["ls", "metrics"]) == 0
+    out = capsys.readouterr().out
+    assert "better" in out.splitlines()[0] and "range" in out.splitlines()[0]
+    psnr = next(line for line in out.splitlines() if line.startswith("psnr"))
+    assert "higher" in psnr and "[0, inf]" in psnr

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -95,7 +96,9 @@ def test_corrupt_scene_is_redone(tmp_path):
     assert _events(victim) == good
 
 
-def test_determinism_across_runs_workers_and_dask(tmp_path):
+def test_determinism_across_runs_workers_and_dask(tmp_path, monkeypatch):
+    # SOURCE_DATE_EPOCH fixes the one time stamp (the `created` attribute): then whole files must match
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
     cfg = preset_config("tiny", n=3)
     runs = {
         "a": Executor(workers=1),
@@ -110,6 +113,9 @@ def test_determinism_across_runs_workers_and_dask(tmp_path):
         data[name] = {i: _events(tmp_path / name / "scenes" / f"{scene_id(i)}.h5") for i in range(3)}
     for name in ("b", "pool", "dask"):
         assert data[name] == data["a"], name
+    digests = {name: [hashlib.sha256((tmp_path / name / "scenes" / f"{scene_id(i)}.h5").read_bytes()).hexdigest()
+                      for i in range(3)] for name in runs}
+    assert all(d == digests["a"] for d in digests.values()), digests
     # different seeds give different events
     other = preset_config("tiny", n=1, seed=1)
     generate(other, tmp_path / "seed1", progress=False)
@@ -299,3 +305,34 @@ def test_profile_prints_stage_table(tmp_path, capsys):
     for stage in ("render", "simulate", "write", "gt", "source"):
         assert stage in text
     assert "per-stage cost" in text
+
+
+def test_validate_catches_split_problems(tiny_dataset, tmp_path, capsys):
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, ds)
+    train = (ds / "splits" / "train.txt").read_text().split()
+    (ds / "splits" / "train.txt").write_text("".join(f"{s}\n" for s in train[1:]))
+    assert main(["validate", str(ds), "--no-checksum"]) == 1
+    assert f"{train[0]}: complete scene is in no split file" in capsys.readouterr().out
+    (ds / "splits" / "train.txt").write_text("".join(f"{s}\n" for s in train))
+    with h5py.File(ds / "scenes" / f"{train[0]}.h5", "r+") as f:
+        f.attrs["split"] = "test"
+    assert main(["validate", str(ds), "--no-checksum"]) == 1
+    assert "attrs/split: 'test', manifest.json says 'train'" in capsys.readouterr().out
+
+
+def test_bad_names_fail_before_anything_is_written(tmp_path, capsys):
+    for extra in (["--sensor", "nope"], ["--scan", "zig"], ["--renderer", "foo"], ["--sim-preset", "loud"],
+                  ["--scan-arg", "speeed_dps=3"], ["--seed", "-1"]):
+        out = tmp_path / extra[1].strip("-=")
+        assert main(["generate", "--out", str(out), "--preset", "tiny", *extra]) == 1
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+        assert not out.exists()
+
+
+def test_smaller_n_than_existing_is_refused(tiny_dataset, capsys):
+    assert main(["generate", "--out", str(tiny_dataset), "--preset", "tiny", "--n", "2"]) == 1
+    assert "beyond --n 2" in capsys.readouterr().err

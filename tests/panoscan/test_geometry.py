@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -225,16 +224,13 @@ def test_coverage_of_a_trajectory_matches_brute_force() -> None:
         coverage_mask(cam, np.zeros((3, 2)), H, W)
 
 
-def test_coverage_full_scan_is_fast() -> None:
+def test_coverage_full_scan_covers_all_longitudes() -> None:
     cam = Camera.preset("dvxplorer")
     t = np.arange(36_001) * 1e-3
     q = quat_multiply(axis_angle_quat(np.array([0, 1.0, 0]), np.radians(10.0) * t),
                       axis_angle_quat(np.array([1.0, 0, 0]), np.radians(5.0)))
-    t0 = time.perf_counter()
     m = coverage_mask(cam, quat_to_matrix(q), 512, 1024)
-    dt = time.perf_counter() - t0
-    assert m[:, :].any(axis=0).all()  # all longitudes
-    assert dt < 8.0, dt  # target < 2 s on a quiet core
+    assert m[:, :].any(axis=0).all()  # all longitudes (its speed is measured in tests/perf)
 
 
 def _reference_dirs(ev: np.ndarray, cam: Camera, t_us: np.ndarray, q: np.ndarray, batch: int) -> np.ndarray:

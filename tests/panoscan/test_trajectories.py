@@ -2,7 +2,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -263,9 +262,20 @@ def test_trajectory_methods_and_validation() -> None:
         Trajectory(tr.t_us, tr.q[:, :3], tr.omega)
 
 
-def test_sampling_is_fast() -> None:
-    t0 = time.perf_counter()
+def test_long_scan_is_sampled_at_1khz() -> None:
+    # speed is measured by tests/perf, not asserted here
     tr = sample_scan("yaw-pitch-rows", np.random.default_rng(0), rows=3, speed_dps=10)
-    dt = time.perf_counter() - t0
     assert len(tr.t_us) > 100_000
-    assert dt < 2.0, dt
+    assert np.all((np.diff(tr.t_us) > 0) & (np.diff(tr.t_us) <= 1000))  # >= 1 kHz, the end sample included
+
+
+def test_trajectory_angles_recover_the_drawn_pitch_and_yaw():
+    from panoscan.trajectories import trajectory_angles
+
+    tr = sample_scan("yaw-sweep", np.random.default_rng(3), pitch_deg=(7.5, 7.5), yaw_start_deg=(30.0, 30.0),
+                     duration_s=2.0)
+    ang = trajectory_angles(tr.q)
+    np.testing.assert_allclose(ang["pitch"], 7.5, atol=1e-9)
+    np.testing.assert_allclose(ang["roll"], 0.0, atol=1e-9)
+    assert abs(ang["yaw"][0] - 30.0) < 1e-9
+    assert abs(abs(ang["yaw"][-1] - ang["yaw"][0]) - tr.params["yaw_extent_deg"]) < 1e-6

@@ -9,6 +9,7 @@ import pytest
 
 from panoscan.cli import main
 from panoscan.format import Scene
+from panoscan.geometry import Camera
 from simulator import SimulatorConfig, simulate
 
 
@@ -32,6 +33,9 @@ def test_simulate_npy_to_h5_and_txt(tmp_path, rng, capsys):
         assert np.array_equal(ev, expect)
         assert sc.attrs["simulator"]["preset"] == "clean"
         assert sc.attrs["simulator"]["config"]["threshold_sigma"] == 0.02
+        assert sc.attrs["content"] == "events" and len(sc.attrs["source"]["sha256"]) == 64
+        assert sc.camera.width == 16 and "nominal" in sc.attrs["calibration_source"]
+    assert main(["validate", str(h5)]) == 0, capsys.readouterr()
 
     txt = tmp_path / "out.txt"
     assert main(["simulate", str(tmp_path / "f.npy"), "--out", str(txt), "--fps", "1000", "--preset", "clean",
@@ -53,6 +57,8 @@ def test_simulate_uint8_rgb_npz_timestamps_and_sensor(tmp_path, rng):
         assert (sc.width, sc.height) == (128, 128)
         ev = sc.events()
         assert len(ev) > 0 and ev["t"].max() <= 5000 and sc.attrs["simulator"]["config"]["cutoff_hz"] == 0
+        assert sc.camera.K[0, 0] == Camera.preset("dvs128").K[0, 0]
+    assert main(["validate", str(out), "-q"]) == 0
 
 
 def test_simulate_image_folder(tmp_path, rng):
