@@ -109,7 +109,7 @@ def card_text(manifest: dict[str, Any], *, command: str | None = None, disk_byte
         "```",
         "",
         "Layout: `manifest.json` (per-scene checksums and records), `splits/{train,val,test}.txt`, "
-        "`scenes/<scene_id>.h5` (scene file schema v1, see DESIGN.md).",
+        "`scenes/<scene_id>.h5` (scene file schema v1, see docs/FORMAT.md of the PanoScan repository).",
         "",
     ]
     return "\n".join(lines)
