@@ -6,7 +6,8 @@ equirectangular panorama. The map is normalised to [0, 1] by :func:`benchmark.im
 counts divided by a high percentile of the non-zero pixels (clipped), or, signed, polarity sums around
 mid-grey. This is the "event image" of the paper's figures, not an intensity reconstruction: it is the
 reference point that shows what the raw events carry. It reads the ground-truth poses
-(``uses_gt_poses = True``), so the leaderboard marks it.
+(``uses_gt_poses = True``), so the leaderboard marks it. Recorded extras: ``events_mapped`` (the number of
+events accumulated: every event of the scene) and ``pixels_with_events`` (panorama pixels that got a vote).
 """
 
 from __future__ import annotations
@@ -83,4 +84,6 @@ class Accumulate(Method):
                 from panoscan.geometry import coverage_mask
 
                 mask = coverage_mask(scene.camera, np.asarray(traj[1]), h, w).astype(bool)
-        return Reconstruction(luma=luma, mask=mask, extra={"events_mapped": int(np.count_nonzero(emap))})
+        # every event read is mapped (one vote, or four bilinear ones, per event); the pixel count is apart
+        return Reconstruction(luma=luma, mask=mask, extra={"events_mapped": int(scene.num_events),
+                                                           "pixels_with_events": int(np.count_nonzero(emap))})

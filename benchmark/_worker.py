@@ -96,7 +96,7 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
             arrays["traj_t_us"], arrays["traj_q"] = recon.trajectory
         npz = Path(job["out_npz"])
         with open(npz.with_name(npz.name + ".partial"), "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez_compressed(fh, **arrays)  # kept with the results: rescoring needs no rerun
         os.replace(npz.with_name(npz.name + ".partial"), npz)
         json.dumps(recon.extra)  # fail here, recorded, if a method's extra is not JSON-able
         out.update(status="ok", setup_s=t1 - t0, end_to_end_s=t2 - t1, event_io_s=io_s, stages=stages,

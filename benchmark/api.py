@@ -8,7 +8,11 @@ The harness builds it once per scene (in a child process), calls :meth:`Method.s
 
 Ground truth is out of a method's reach through this API: :class:`Scene` exposes events, calibration and
 the panorama shape, and the trajectory only to methods that declare ``uses_gt_poses = True``; the ground-truth
-luma and mask are never exposed.
+luma and mask are never exposed. The scene file's root attributes are filtered too (:data:`PUBLIC_ATTRS`):
+a method sees only what a real capture would know about itself (its id, split, sensor, whether it is a real
+capture), never the scan parameters, the generation config, seeds, the source panorama's metadata or the
+simulator parameters drawn for the scene. The guard is against accidental use: a method runs in-process
+with the scene's path, so deliberately opening the file behind the API is against the rules, not impossible.
 """
 
 from __future__ import annotations
@@ -28,10 +32,20 @@ from panoscan.config import from_dict, to_dict
 from panoscan.errors import MissingDependencyError, PanoScanError
 
 __all__ = ["Method", "Scene", "Reconstruction", "ReconstructionError", "GTPoseAccessError", "EmptyConfig",
-           "timer", "check_requires", "EXTRA_MODULES"]
+           "timer", "check_requires", "EXTRA_MODULES", "PUBLIC_ATTRS", "GT_POSE_ATTRS"]
 
 #: The module whose presence shows that an extra is installed.
 EXTRA_MODULES: dict[str, str] = {"torch": "torch", "mitsuba": "mitsuba", "dask": "distributed"}
+
+#: Root attributes every method may read through :attr:`Scene.attrs`: what a real capture knows about
+#: itself. Left out on purpose: ``scan`` / ``scan_preset`` (the trajectory's parameters), ``seed``,
+#: ``scene_index``, ``simulator_seed``, ``generate_config``, ``config_hash`` (enough to regenerate the ground
+#: truth), ``source`` (the panorama's id and metadata), ``simulator`` (the thresholds and noise drawn for this
+#: scene: the sensor model's ground truth; a real capture knows only its nominal biases, which the sensor
+#: preset implies), ``renderer``, ``y_white``, ``white_level``, ``frames_rendered`` and provenance fields.
+PUBLIC_ATTRS: tuple[str, ...] = ("scene_id", "split", "sensor", "sensor_preset", "real", "schema_version")
+#: What a method that declares ``uses_gt_poses`` sees in addition: the scan's preset and drawn parameters.
+GT_POSE_ATTRS: tuple[str, ...] = ("scan", "scan_preset")
 
 #: Allowed excursion outside [0, 1] before a luma value counts as out of range (then it is clipped).
 _RANGE_TOL = 1e-5
@@ -223,8 +237,14 @@ class Scene:
 
     @property
     def attrs(self) -> dict[str, Any]:
-        """The scene file's root attributes (sensor and scan presets, simulator parameters, ...)."""
-        return dict(self._f.attrs)
+        """The root attributes a method may know: :data:`PUBLIC_ATTRS` (+ :data:`GT_POSE_ATTRS` with GT poses).
+
+        A copy: changing it changes nothing in the file.
+        """
+        import copy
+
+        allowed = PUBLIC_ATTRS + (GT_POSE_ATTRS if self._allow else ())
+        return {k: copy.deepcopy(v) for k, v in self._f.attrs.items() if k in allowed}
 
     @property
     def camera(self) -> Any:

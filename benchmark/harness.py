@@ -20,16 +20,25 @@ A method that raises, returns a malformed reconstruction, crashes or runs past t
 with its error (type, message, traceback tail) and the run goes on. A metric that raises or returns a
 non-finite value is recorded as missing with its error, never averaged in silently.
 
-Results (DESIGN.md "Results")::
+Results (DESIGN.md "Results"; the split is part of the path, so runs on different splits never mix)::
 
-    OUT/<dataset>/<label>/<scene_id>.json          one per scene (see RESULT_SCHEMA_VERSION)
-    OUT/<dataset>/<label>/summary.json             one per run: metric specs, aggregates, failures
-    OUT/<dataset>/<label>/reconstructions/<id>.png 8-bit luma (+ <id>.mask.png when the mask is partial)
-    OUT/<dataset>/_scenes/<id>/{gt,events}.png     ground truth and event image, once per scene
-    OUT/.cache/<dataset>/<id>-HxW.npz               reference-free event contexts (a cache: deletable)
+    OUT/<dataset>/<split>/<label>/<scene_id>.json           one per scene (see RESULT_SCHEMA_VERSION)
+    OUT/<dataset>/<split>/<label>/summary.json              metric specs, aggregates, failures
+    OUT/<dataset>/<split>/<label>/reconstructions/<id>.npz  full-precision luma, mask, trajectory
+    OUT/<dataset>/<split>/<label>/reconstructions/<id>.png  8-bit luma (+ <id>.mask.png when the mask is partial)
+    OUT/<dataset>/_scenes/<id>/{gt,events}.png              ground truth and event image, once per scene
+    OUT/.cache/<dataset>/<id>-HxW.npz                        reference-free event contexts (a cache: deletable)
 
-A rerun skips the scenes whose result file is ``ok`` with the same run key: a hash of the method name,
-version, configuration, alignment and metric set. Failed scenes are run again.
+``<label>`` is the method's name, with ``@<alignment>`` appended when the alignment is not ``none``, unless
+given. ``summary.json`` is rebuilt after every run from every per-scene file of the split in the folder that
+has the run's key: a run on a few scenes (``scene_ids``) adds to the summary instead of shrinking it; files
+of another key (an earlier configuration) are listed as ``stale`` and scenes never run as ``not_run``.
+
+A rerun skips the scenes whose result file is ``ok`` with the same run key (a hash of the method name,
+version, configuration, alignment and metric set) and no metric error. A scene that is ``ok`` with the same
+method key (name, version, configuration) but another run key or a metric error is scored again from its
+stored ``.npz`` without running the method (``rescore=True`` does this for every scene). Failed scenes are
+run again; ``force=True`` runs every scene again.
 """
 
 from __future__ import annotations
@@ -40,6 +49,7 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -56,15 +66,16 @@ from benchmark._worker import peak_rss_mb
 from benchmark.api import Reconstruction, check_requires
 from panoscan import registry
 from panoscan.config import apply_overrides, to_dict
-from panoscan.errors import PanoScanError, unknown_name
+from panoscan.errors import PanoScanError, UnknownNameError, unknown_name
 from panoscan.provenance import provenance
 
-__all__ = ["run_benchmark", "RunResult", "Dataset", "open_dataset", "run_key", "metric_specs",
+__all__ = ["run_benchmark", "RunResult", "Dataset", "open_dataset", "run_key", "method_key", "metric_specs",
            "RESULT_SCHEMA_VERSION", "SUMMARY_SCHEMA_VERSION", "ALIGNMENTS", "DEFAULT_PANO_SHAPE",
            "score_reconstruction"]
 
-RESULT_SCHEMA_VERSION = 1
-SUMMARY_SCHEMA_VERSION = 1
+#: 2: the split is in the path, method_key and reconstruction.npz recorded, the summary covers the split.
+RESULT_SCHEMA_VERSION = 2
+SUMMARY_SCHEMA_VERSION = 2
 ALIGNMENTS: tuple[str, ...] = ("none", "affine", "histogram")
 #: Panorama shape for scenes without a ground-truth panorama and without a ``pano_shape`` attribute.
 DEFAULT_PANO_SHAPE = (512, 1024)
@@ -109,6 +120,9 @@ def open_dataset(data_dir: str | Path) -> Dataset:
         PanoScanError: the folder, its ``scenes/`` or ``splits/`` is missing, or the manifest is not JSON.
     """
     root = Path(data_dir)
+    if root.exists() and not root.is_dir():
+        raise PanoScanError(f"{root} is not a folder (give the dataset folder, which holds manifest.json, "
+                            "splits/ and scenes/)")
     if not root.is_dir():
         raise PanoScanError(f"dataset folder {root} does not exist")
     for sub in ("scenes", "splits"):
@@ -178,6 +192,13 @@ def run_key(method: dict[str, Any], alignment: str, metric_names: Sequence[str])
     """The rerun key: a hash of method name, version, configuration, alignment and metric set."""
     blob = json.dumps({"method": method["name"], "version": method["version"], "config": method["config"],
                        "alignment": alignment, "metrics": sorted(metric_names)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def method_key(method: dict[str, Any]) -> str:
+    """The key of a method's output: a hash of its name, version and configuration (not of the scoring)."""
+    blob = json.dumps({"method": method["name"], "version": method["version"], "config": method["config"]},
+                      sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -528,19 +549,50 @@ def _save_scene_images(scene_dir: Path, scene_file: Any, info: _SceneInfo) -> st
     return "; ".join(notes) or None
 
 
+def _default_label(method_name: str, alignment: str) -> str:
+    return method_name if alignment == "none" else f"{method_name}@{alignment}"
+
+
+def _select_scenes(ds: Dataset, split: str, split_ids: list[str], scene_ids: Sequence[str]) -> list[str]:
+    """The requested scenes, checked against the split (naming another split's scene says which)."""
+    ids = list(dict.fromkeys(str(s) for s in scene_ids))
+    for sid in ids:
+        if sid in split_ids:
+            continue
+        import difflib
+
+        elsewhere = ""
+        for other in SPLITS:
+            if other != split and (ds.root / "splits" / f"{other}.txt").is_file() and sid in ds.split(other):
+                elsewhere = f"; it is in split {other!r} (use --split {other})"
+                break
+        close = difflib.get_close_matches(sid, split_ids, n=1, cutoff=0.5)
+        hint = f"; did you mean {close[0]!r}?" if close and not elsewhere else ""
+        shown = ", ".join(split_ids[:5]) + (f", ... ({len(split_ids)} in all)" if len(split_ids) > 5 else "")
+        raise UnknownNameError(f"scene {sid!r} is not in split {split!r} of {ds.root}{elsewhere}{hint} "
+                               f"(its scenes: {shown}; see {ds.root / 'splits' / f'{split}.txt'})")
+    return ids
+
+
 def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", scene_ids: Sequence[str] | None = None,
                   method_args: Any = None, workers: int = 1, timeout_s: float | None = None,
                   out_dir: str | Path | None = None, metrics: Sequence[str] | None = None,
                   alignment: str = "none", *, label: str | None = None, threads: int | None = None,
-                  scene_images: bool = True, progress: bool | Callable[[dict[str, Any]], None] = False
-                  ) -> RunResult:
+                  scene_images: bool = True, progress: bool | Callable[[dict[str, Any]], None] = False,
+                  rescore: bool = False, force: bool = False) -> RunResult:
     """Run a registered method over a split, score it and write the result files.
+
+    Which scenes run: a scene whose result is ``ok`` with the same run key and no metric error is skipped;
+    one that is ``ok`` with the same method key (name, version, configuration) and a stored full-precision
+    reconstruction is scored again without running the method (its metric set or alignment changed, a
+    metric failed, or ``rescore``); every other scene (failed, never run, another configuration) runs.
 
     Args:
         method_name: a name in the ``methods`` registry.
         data_dir: the dataset folder.
         split: which ``splits/<split>.txt``.
-        scene_ids: a subset of the split (in this order); None = the whole split.
+        scene_ids: a subset of the split (in this order); None = the whole split. The summary still covers
+            every scene of the split with a result of this run key.
         method_args: configuration overrides: a dict, ``key=value`` strings, or a Config instance.
         workers: how many scenes run at a time (one child process each).
         timeout_s: wall-clock limit per scene for the method (its setup and reconstruction, not the
@@ -548,18 +600,21 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
         out_dir: the results root (default ``results``).
         metrics: metric names; None = every registered metric that can be loaded.
         alignment: ``none`` (the paper's protocol), ``affine`` or ``histogram`` before full-reference metrics.
-        label: the results folder and leaderboard row name (default the method name), to keep runs with
-            different configurations apart.
+        label: the results folder and leaderboard row name (default the method name, with ``@<alignment>``
+            appended when the alignment is not ``none``), to keep runs with different configurations apart.
         threads: when set, OMP/MKL/OpenBLAS/Numba thread counts of each child.
         scene_images: store the ground truth and event image of each scene for the leaderboard's grid.
         progress: True for a tqdm bar on stderr, or a callable called with each scene's record.
+        rescore: score again every chosen scene with a stored reconstruction of this method key (no method
+            run); scenes without one run as usual.
+        force: run the method on every chosen scene again, whatever is stored.
 
     Returns:
         The :class:`RunResult` (summary as written to ``summary.json``).
 
     Raises:
         PanoScanError: bad arguments, a dataset that is not one, an unknown method, metric, split or
-            scene, a missing extra. Failures of the method on a scene are recorded, not raised.
+            scene, an empty split, a missing extra. Failures of the method on a scene are recorded, not raised.
     """
     t_run = time.perf_counter()
     if alignment not in ALIGNMENTS:
@@ -569,19 +624,18 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     workers = int(workers)
     if timeout_s is not None and not float(timeout_s) > 0:
         raise PanoScanError(f"timeout must be > 0 seconds, got {timeout_s}")
-    label = label or method_name
+    label = label or _default_label(method_name, alignment)
     if not _SAFE.match(label) or label.startswith("_"):
         raise PanoScanError(f"label {label!r} must be a plain file name (letters, digits, . _ + @ -)")
+    if not _SAFE.match(str(split)):
+        raise PanoScanError(f"split {split!r} must be a plain name (letters, digits, . _ + @ -), e.g. test")
 
     ds = open_dataset(data_dir)
     split_ids = ds.split(split)
-    if scene_ids is None:
-        ids = split_ids
-    else:
-        ids = list(dict.fromkeys(scene_ids))
-        for sid in ids:
-            if sid not in split_ids:
-                raise unknown_name(f"scene of split {split!r}", sid, split_ids)
+    if not split_ids:
+        raise PanoScanError(f"split {split!r} of {ds.root} is empty ({ds.root / 'splits' / f'{split}.txt'} "
+                            "lists no scenes)")
+    ids = split_ids if scene_ids is None else _select_scenes(ds, split, split_ids, scene_ids)
     cls, _cfg, method, ref = _build_method(method_name, method_args)
     check_requires(tuple(cls.requires or ()), f"method {method_name!r}")
     metric_objs, specs, unavailable = metric_specs(metrics)
@@ -592,19 +646,26 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
             raise PanoScanError(f"alignment {alignment!r} needs benchmark.metrics.full_reference.align: {exc}") \
                 from None
     key = run_key(method, alignment, list(specs))
+    mkey = method_key(method)
 
     out_root = Path(out_dir) if out_dir is not None else Path("results")
-    mdir = out_root / ds.name / label
+    mdir = out_root / ds.name / split / label
     (mdir / "reconstructions").mkdir(parents=True, exist_ok=True)
     prov = provenance()
 
     records: dict[str, dict[str, Any]] = {}
     todo: list[str] = []
+    to_rescore: list[tuple[str, dict[str, Any]]] = []
     for sid in ids:
         rec = _load_json(mdir / f"{sid}.json")
-        if rec and rec.get("status") == "ok" and rec.get("run_key") == key:
+        ok = bool(rec) and rec.get("status") == "ok"
+        if force or not ok:
+            todo.append(sid)
+        elif rec.get("run_key") == key and not rec.get("metric_errors") and not rescore:
             rec["skipped"] = True
             records[sid] = rec
+        elif rec.get("method_key") == mkey and _stored_npz(mdir, rec) is not None:
+            to_rescore.append((sid, rec))
         else:
             todo.append(sid)
 
@@ -612,15 +673,17 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     if progress is True:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(ids), initial=len(ids) - len(todo), desc=f"bench {label}", unit="scene",
+        bar = tqdm(total=len(ids), initial=len(records), desc=f"bench {label}", unit="scene",
                    file=sys.stderr, dynamic_ncols=True)
     notify = progress if callable(progress) else None
 
     base = {"schema_version": RESULT_SCHEMA_VERSION, "kind": "panoscan.result", "dataset": ds.name,
             "data_dir": str(ds.root.resolve()), "split": split, "method": method, "label": label,
-            "run_key": key, "alignment": alignment, "metric_specs": specs}
+            "run_key": key, "method_key": mkey, "alignment": alignment, "metric_specs": specs}
     env = _child_env(threads)
     contexts = _ContextCache(out_root / ".cache" / ds.name)
+    scoring = _Scoring(metrics=metric_objs, alignment=alignment, explicit=metrics is not None, contexts=contexts,
+                       mdir=mdir, scenes_dir=out_root / ds.name / "_scenes", scene_images=scene_images)
 
     def finish(sid: str, rec: dict[str, Any]) -> None:
         rec = {**base, "scene_id": sid, **rec, "provenance": {**prov, "created": _now()}}
@@ -649,19 +712,30 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
             pending.append(_Job(info=info, work=work))
         running: list[_Job] = []
         try:
-            while pending or running:
+            while pending or running or to_rescore:
                 while pending and len(running) < workers:
                     job = pending.pop(0)
                     _launch(job, method, ref, env)
                     running.append(job)
                 done = [j for j in running if _poll(j, timeout_s)]
                 if not done:
-                    time.sleep(0.02)
+                    if to_rescore:  # score stored reconstructions while the methods run
+                        sid, old = to_rescore.pop(0)
+                        new = _rescore(sid, old, ds.scene_path(sid), scoring)
+                        if new is None:  # the stored reconstruction is unusable: run the method
+                            try:
+                                pending.append(_Job(info=_scene_info(sid, ds.scene_path(sid)), work=work))
+                            except Exception as exc:
+                                finish(sid, _failure("error", type(exc).__name__,
+                                                     f"{ds.scene_path(sid)}: cannot read the scene: {exc}"))
+                        else:
+                            finish(sid, new)
+                    else:
+                        time.sleep(0.02)
                     continue
                 for job in done:
                     running.remove(job)
-                    finish(job.info.scene_id, _reap(job, timeout_s, metric_objs, alignment, metrics is not None,
-                                                    contexts, mdir, out_root / ds.name / "_scenes", scene_images))
+                    finish(job.info.scene_id, _reap(job, timeout_s, scoring))
         finally:
             for job in running:
                 _kill(job)
@@ -670,11 +744,29 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
             if bar is not None:
                 bar.close()
 
-    summary = _summary(base, ids, records, specs, unavailable, prov, workers, timeout_s, threads,
+    # the summary covers every scene of the split with a result of this run key, not only this call's
+    stale, not_run = [], []
+    for sid in split_ids:
+        if sid in records:
+            continue
+        rec = _load_json(mdir / f"{sid}.json")
+        if rec is None:
+            not_run.append(sid)
+        elif rec.get("run_key") != key:
+            stale.append(sid)
+        else:
+            rec["skipped"] = True
+            records[sid] = rec
+    included = [sid for sid in split_ids if sid in records]
+    summary = _summary(base, included, records, specs, unavailable, prov, workers, timeout_s, threads,
                        time.perf_counter() - t_run, ref, metric_objs)
+    summary["split_scenes"] = len(split_ids)
+    summary["not_run"] = not_run
+    summary["stale"] = stale
+    summary["requested"] = ids
     _write_json(mdir / "summary.json", summary)
     return RunResult(summary=summary, summary_path=mdir / "summary.json", method_dir=mdir,
-                     records={sid: records[sid] for sid in ids if sid in records})
+                     records={sid: records[sid] for sid in included})
 
 
 def _now() -> str:
@@ -685,9 +777,10 @@ def _now() -> str:
 
 def _load_json(path: Path) -> dict[str, Any] | None:
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
+    return data if isinstance(data, dict) else None
 
 
 def _failure(status: str, kind: str, message: str, traceback: str = "", **extra: Any) -> dict[str, Any]:
@@ -695,11 +788,87 @@ def _failure(status: str, kind: str, message: str, traceback: str = "", **extra:
             "metrics": {}, "metric_errors": {}, **extra}
 
 
-def _reap(job: _Job, timeout_s: float | None, metrics: dict[str, Any], alignment: str, explicit: bool,
-          contexts: _ContextCache, mdir: Path, scenes_dir: Path, scene_images: bool) -> dict[str, Any]:
-    """Turn an ended child into the scene's result record (scoring it when it succeeded)."""
+@dataclass
+class _Scoring:
+    """Everything scoring needs, the same for every scene of a run."""
+
+    metrics: dict[str, Any]
+    alignment: str
+    explicit: bool
+    contexts: _ContextCache
+    mdir: Path
+    scenes_dir: Path
+    scene_images: bool
+
+
+def _stored_npz(mdir: Path, rec: dict[str, Any]) -> Path | None:
+    rel = (rec.get("reconstruction") or {}).get("npz")
+    if not rel:
+        return None
+    path = mdir / rel
+    return path if path.is_file() else None
+
+
+def _load_recon(path: Path) -> Reconstruction:
+    with np.load(path) as z:
+        traj = (z["traj_t_us"], z["traj_q"]) if "traj_t_us" in z else None
+        return Reconstruction(luma=z["luma"], mask=z["mask"], trajectory=traj)
+
+
+def _score(recon: Reconstruction, info: _SceneInfo, sc: _Scoring, npz_src: Path | None) -> dict[str, Any]:
+    """Score a reconstruction, store its images (and its full-precision ``.npz``); the record's scoring part."""
+    from benchmark.images import write_png
     from panoscan.format import Scene as SceneFile
 
+    t0 = time.perf_counter()
+    note = None
+    with SceneFile(info.path) as sf:
+        extra_info: dict[str, Any] = {}
+        values, errors = score_reconstruction(recon, sf, info, sc.metrics, sc.alignment, sc.explicit, sc.contexts,
+                                              extra_info)
+        if sc.scene_images:
+            note = _save_scene_images(sc.scenes_dir / info.scene_id, sf, info)
+    scoring_s = time.perf_counter() - t0
+
+    sid = info.scene_id
+    images = {"luma": f"reconstructions/{sid}.png", "npz": f"reconstructions/{sid}.npz"}
+    write_png(sc.mdir / images["luma"], recon.luma)
+    if npz_src is not None:
+        shutil.move(str(npz_src), str(sc.mdir / images["npz"]))
+    mask_path = sc.mdir / "reconstructions" / f"{sid}.mask.png"
+    if not recon.mask.all():
+        write_png(mask_path, recon.mask.astype(np.uint8) * 255)
+        images["mask"] = f"reconstructions/{sid}.mask.png"
+    elif mask_path.exists():
+        mask_path.unlink()
+    out = {"metrics": values, "metric_errors": errors, "scoring_s": scoring_s,
+           "reconstruction": {**images, "mask_fraction": float(recon.mask.mean()),
+                              "has_trajectory": recon.trajectory is not None},
+           "alignment_fit": extra_info.get("alignment", {"mode": sc.alignment})}
+    if note:
+        out["notes"] = note
+    return out
+
+
+def _rescore(sid: str, old: dict[str, Any], path: Path, sc: _Scoring) -> dict[str, Any] | None:
+    """Score a stored reconstruction again; None when it (or the scene) cannot be read."""
+    npz = _stored_npz(sc.mdir, old)
+    if npz is None or not path.is_file():
+        return None
+    try:
+        info = _scene_info(sid, path)
+        recon = _load_recon(npz).validated(info.pano_shape)
+    except Exception:  # a damaged or foreign file: the method runs again
+        return None
+    scored = _score(recon, info, sc, None)
+    keep = {k: v for k, v in old.items() if k in ("peak_memory_mb", "memory", "returncode", "extra", "scene")}
+    timings = {**(old.get("timings") or {}), "scoring_s": scored.pop("scoring_s")}
+    return {"status": "ok", "error": None, **keep, **scored, "timings": timings, "rescored": True,
+            "reconstructed": (old.get("provenance") or {}).get("created")}
+
+
+def _reap(job: _Job, timeout_s: float | None, sc: _Scoring) -> dict[str, Any]:
+    """Turn an ended child into the scene's result record (scoring it when it succeeded)."""
     if job.log:
         job.log.close()
     f = job.files
@@ -730,37 +899,10 @@ def _reap(job: _Job, timeout_s: float | None, metrics: dict[str, Any], alignment
         err = res.get("error") or {"type": "UnknownError", "message": "no error recorded", "traceback": ""}
         return _failure("error", err["type"], err["message"], err.get("traceback", ""), **common)
 
-    with np.load(f["recon.npz"]) as z:
-        traj = (z["traj_t_us"], z["traj_q"]) if "traj_t_us" in z else None
-        recon = Reconstruction(luma=z["luma"], mask=z["mask"], trajectory=traj)
-    t0 = time.perf_counter()
-    note = None
-    with SceneFile(job.info.path) as sf:
-        extra_info: dict[str, Any] = {}
-        values, errors = score_reconstruction(recon, sf, job.info, metrics, alignment, explicit, contexts,
-                                              extra_info)
-        if scene_images:
-            note = _save_scene_images(scenes_dir / job.info.scene_id, sf, job.info)
-    common["timings"]["scoring_s"] = time.perf_counter() - t0
-
-    from benchmark.images import write_png
-
-    sid = job.info.scene_id
-    images = {"luma": f"reconstructions/{sid}.png"}
-    write_png(mdir / images["luma"], recon.luma)
-    mask_path = mdir / "reconstructions" / f"{sid}.mask.png"
-    if not recon.mask.all():
-        write_png(mask_path, recon.mask.astype(np.uint8) * 255)
-        images["mask"] = f"reconstructions/{sid}.mask.png"
-    elif mask_path.exists():
-        mask_path.unlink()
-    out = {"status": "ok", "error": None, "metrics": values, "metric_errors": errors, **common,
-           "reconstruction": {**images, "mask_fraction": float(recon.mask.mean()),
-                              "has_trajectory": recon.trajectory is not None},
-           "alignment_fit": extra_info.get("alignment", {"mode": alignment}), "extra": res.get("extra", {})}
-    if note:
-        out["notes"] = note
-    return out
+    recon = _load_recon(f["recon.npz"])
+    scored = _score(recon, job.info, sc, f["recon.npz"])
+    common["timings"]["scoring_s"] = scored.pop("scoring_s")
+    return {"status": "ok", "error": None, **scored, **common, "extra": res.get("extra", {})}
 
 
 def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, Any]], specs: dict[str, Any],
@@ -768,9 +910,10 @@ def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, 
              threads: int | None, wall: float, ref: str, metric_objs: dict[str, Any]) -> dict[str, Any]:
     per_scene: dict[str, Any] = {}
     failures = []
-    counts = {"total": len(ids), "ok": 0, "error": 0, "timeout": 0, "skipped": 0}
+    counts = {"total": len(ids), "ok": 0, "error": 0, "timeout": 0, "skipped": 0, "rescored": 0}
     vals: dict[str, list[float]] = {m: [] for m in specs}
     missing: dict[str, int] = {m: 0 for m in specs}
+    metric_failures: dict[str, dict[str, Any]] = {}
     stage_vals: dict[str, list[float]] = {}
     timing_vals: dict[str, list[float]] = {"setup_s": [], "end_to_end_s": [], "event_io_s": []}
     mem: list[float] = []
@@ -781,6 +924,7 @@ def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, 
         status = rec.get("status", "error")
         counts[status] = counts.get(status, 0) + 1
         counts["skipped"] += int(bool(rec.get("skipped")))
+        counts["rescored"] += int(bool(rec.get("rescored")) and not rec.get("skipped"))
         tim = rec.get("timings", {}) or {}
         per_scene[sid] = {"status": status, "metrics": rec.get("metrics", {}),
                           "metric_errors": rec.get("metric_errors", {}),
@@ -791,6 +935,9 @@ def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, 
             failures.append({"scene_id": sid, "status": status, "type": err.get("type"),
                              "message": err.get("message")})
             continue
+        for m, msg in (rec.get("metric_errors") or {}).items():
+            entry = metric_failures.setdefault(m, {"n": 0, "scene_id": sid, "message": msg})
+            entry["n"] += 1
         for m in specs:
             v = (rec.get("metrics") or {}).get(m)
             if v is None:
@@ -811,8 +958,8 @@ def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, 
     timing["peak_memory_mb"] = _stats(mem)
     return {**{k: v for k, v in base.items() if k != "kind"}, "kind": "panoscan.summary",
             "schema_version": SUMMARY_SCHEMA_VERSION, "scenes": ids, "counts": counts,
-            "aggregate": aggregate, "timing": timing, "failures": failures, "per_scene": per_scene,
-            "metrics_unavailable": unavailable,
+            "aggregate": aggregate, "timing": timing, "failures": failures, "metric_failures": metric_failures,
+            "per_scene": per_scene, "metrics_unavailable": unavailable,
             "run": {"workers": workers, "timeout_s": timeout_s, "threads": threads, "wall_s": wall},
             "plugins": {"method": {"name": base["method"]["name"], "target": ref,
                                    "version": base["method"]["version"]},

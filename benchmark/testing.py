@@ -18,7 +18,7 @@ import numpy as np
 from benchmark.api import Method, Reconstruction, Scene
 
 __all__ = ["FailingMethod", "SlowMethod", "BadShapeMethod", "PeekingMethod", "StagedMethod", "MemoryMethod",
-           "EchoTrajectoryMethod", "TEST_METHODS", "TEST_METRICS", "register_test_methods",
+           "EchoTrajectoryMethod", "TEST_METHODS", "TEST_METRICS", "FLAKY_ENV", "flaky_metric", "register_test_methods",
            "unregister_test_methods", "make_tiny_dataset", "tiny_events"]
 
 
@@ -161,6 +161,25 @@ def trajectory_length_gap(t_us: np.ndarray, q: np.ndarray, t_ref_us: np.ndarray,
     return float(np.rad2deg(np.max(quat_angle(ref, q))))
 
 
+#: Environment variable that makes :func:`flaky_metric` fail (as a metric without its weights would).
+FLAKY_ENV = "PANOSCAN_TEST_METRIC_FAIL"
+
+
+def flaky_metric(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Mean prediction over the mask (full reference); raises while ``$PANOSCAN_TEST_METRIC_FAIL`` is set.
+
+    Stands in for a metric whose weights are missing: it fails with an install hint until "installed".
+    """
+    import os
+
+    from panoscan.errors import MissingDependencyError
+
+    if os.environ.get(FLAKY_ENV):
+        raise MissingDependencyError("test-flaky weights missing: run panoscan weights install test-flaky")
+    p = np.asarray(pred, dtype=np.float64)
+    return float(p[mask].mean() if mask is not None else p.mean())
+
+
 def _metric(name: str, fn: Any, higher: bool, rng: tuple[float, float], kind: str) -> Any:
     from benchmark.metrics.base import Metric
 
@@ -170,10 +189,11 @@ def _metric(name: str, fn: Any, higher: bool, rng: tuple[float, float], kind: st
 TEST_MAE = _metric("test-mae", mean_abs_error, False, (0.0, 1.0), "full_reference")
 TEST_VALID = _metric("test-valid", masked_fraction, True, (0.0, 1.0), "reference_free")
 TEST_TRAJ = _metric("test-traj", trajectory_length_gap, False, (0.0, 180.0), "trajectory")
+TEST_FLAKY = _metric("test-flaky", flaky_metric, True, (0.0, 1.0), "full_reference")
 
 #: name -> ``module:attr`` of every test metric.
 TEST_METRICS: dict[str, str] = {"test-mae": f"{__name__}:TEST_MAE", "test-valid": f"{__name__}:TEST_VALID",
-                                "test-traj": f"{__name__}:TEST_TRAJ"}
+                                "test-traj": f"{__name__}:TEST_TRAJ", "test-flaky": f"{__name__}:TEST_FLAKY"}
 
 
 def register_test_methods(metrics: bool = True) -> list[str]:
@@ -300,13 +320,16 @@ def tiny_events(pano_luma: np.ndarray, camera: Any, t_us: np.ndarray, q: np.ndar
 
 def make_tiny_dataset(root: str | Any, n_scenes: int = 2, *, seed: int = 0, real: tuple[int, ...] = (),
                       pano_shape: tuple[int, int] = (64, 128), sensor: tuple[int, int] = (64, 48),
-                      hfov_deg: float = 60.0, duration_s: float = 1.0, name: str = "tiny") -> Any:
+                      hfov_deg: float = 60.0, duration_s: float = 1.0, name: str = "tiny",
+                      val: tuple[int, ...] = ()) -> Any:
     """Write a tiny dataset folder (DESIGN.md layout) for tests and examples; returns its path.
 
     Each scene: a ``sensor`` (width, height) pinhole camera, a smooth random ``pano_shape`` panorama as
     ground truth, a ``duration_s`` yaw sweep and events from :func:`tiny_events`; the GT mask is the scan's
-    coverage. Every scene is in the ``test`` split (``train`` and ``val`` are empty). Scenes whose index is
-    in ``real`` are flagged as real captures (root attribute ``real``).
+    coverage. Scenes whose index is in ``val`` are in the ``val`` split, the others in ``test`` (``train``
+    is empty). Scenes whose index is in ``real`` are flagged as real captures (root attribute ``real``).
+    The root attributes mimic ``panoscan generate``'s (scan parameters, simulator parameters, generation
+    config, source metadata), so tests can check what a method may see of them.
     """
     import json
     from pathlib import Path
@@ -318,11 +341,12 @@ def make_tiny_dataset(root: str | Any, n_scenes: int = 2, *, seed: int = 0, real
     (root / "scenes").mkdir(parents=True, exist_ok=True)
     (root / "splits").mkdir(exist_ok=True)
     camera = Camera.pinhole(sensor[0], sensor[1], hfov_deg)
-    ids = []
+    splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
     seeds = np.random.SeedSequence(seed).spawn(n_scenes)
     for k in range(n_scenes):
         rng = np.random.default_rng(seeds[k])
         sid = f"tiny{k:04d}"
+        split = "val" if k in val else "test"
         pano = _tiny_panorama(rng, *pano_shape)
         t_us, q = _tiny_trajectory(rng, duration_s)
         ev = tiny_events(pano, camera, t_us, q)
@@ -332,14 +356,18 @@ def make_tiny_dataset(root: str | Any, n_scenes: int = 2, *, seed: int = 0, real
             wr.write_trajectory(t_us, q)
             wr.write_calibration(camera)
             wr.write_gt(pano, mask)
-            wr.set_attrs(scene_id=sid, split="test", seed=int(seeds[k].generate_state(1)[0]),
+            wr.set_attrs(scene_id=sid, split=split, seed=int(seeds[k].generate_state(1)[0]), scene_index=k,
                          real=bool(k in real), scan_preset="yaw-sweep", sensor_preset="pinhole-tiny",
-                         source={"kind": "tiny", "id": sid, "sha256": ""})
-        ids.append(sid)
-    (root / "splits" / "test.txt").write_text("\n".join(ids) + "\n")
-    for split in ("train", "val"):
-        (root / "splits" / f"{split}.txt").write_text("")
-    (root / "manifest.json").write_text(json.dumps({"schema_version": 1, "name": name, "seed": seed,
-                                                    "counts": {"test": len(ids), "train": 0, "val": 0},
-                                                    "scenes": {s: {"split": "test"} for s in ids}}, indent=2))
+                         sensor="pinhole-tiny",
+                         scan={"preset": "yaw-sweep", "params": {"duration_s": float(duration_s),
+                                                                 "t0_us": int(t_us[0]), "t1_us": int(t_us[-1])}},
+                         simulator={"pos_threshold": 0.15, "neg_threshold": 0.15, "model": "tiny_events"},
+                         generate_config={"seed": int(seed), "n_scenes": int(n_scenes), "scan": "yaw-sweep"},
+                         source={"kind": "tiny", "id": sid, "sha256": "", "meta": {"pano_mean": float(pano.mean())}})
+        splits[split].append(sid)
+    for split, ids in splits.items():
+        (root / "splits" / f"{split}.txt").write_text("".join(f"{i}\n" for i in ids))
+    (root / "manifest.json").write_text(json.dumps(
+        {"schema_version": 1, "name": name, "seed": seed, "counts": {k: len(v) for k, v in splits.items()},
+         "scenes": {i: {"split": k} for k, v in splits.items() for i in v}}, indent=2))
     return root

@@ -5,7 +5,9 @@ mailed or published as is. Tables sort by clicking a header; ``#sort=TABLE_ID:CO
 sorts on load (several, comma-separated). The grid shows, for each chosen scene, the ground truth, the
 event image and every method's reconstruction, each with a crop box drawn on it and the crop enlarged
 beneath. The crop is the window of the ground truth (else the event image) with the largest variance
-inside the scanned region.
+inside the scanned region. A method's image is shown only for scenes its run reconstructed (status ``ok``
+in its summary); a failed, timed-out or absent scene gets a placeholder saying so, never an older file.
+Each (dataset, split, alignment) group has its own section, tables and grid.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ figure{margin:0;width:300px}figure img{display:block;width:100%;image-rendering:
 figure img.crop{margin-top:3px;width:50%}
 figcaption{font-size:.78em;color:#444;text-align:center;white-space:normal}
 .meta{font-size:.8em;color:#666}
+div.ph{width:300px;height:150px;display:flex;align-items:center;justify-content:center;background:#f4f4f4;
+color:#a33;border:1px dashed #caa;font-size:.9em}
 """
 
 _JS = r"""
@@ -100,8 +104,8 @@ def _slug(s: str) -> str:
 
 
 def table_id(t: Table) -> str:
-    """The element id of a table (``t-<dataset>-<key>``), usable in ``#sort=``."""
-    return f"t-{_slug(t.dataset)}-{_slug(t.key)}"
+    """The element id of a table (``t-<dataset>-<split>-<alignment>-<key>``), usable in ``#sort=``."""
+    return f"t-{_slug(t.dataset)}-{_slug(t.split)}-{_slug(t.alignment)}-{_slug(t.key)}"
 
 
 def _cell_html(c: Cell) -> str:
@@ -120,7 +124,7 @@ def _table_html(t: Table) -> str:
         f"{html.escape(_header_text(c, 'html'))}</th>" for c in t.columns)
     body = "\n".join("<tr>" + "".join(_cell_html(c) for c in row) + "</tr>" for row in t.rows)
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in t.notes)
-    return (f"<h3>{html.escape(t.title)}</h3>\n<div class=\"scroll\"><table class=\"lb sortable\" "
+    return (f"<h3 title=\"{html.escape(t.heading)}\">{html.escape(t.title)}</h3>\n<div class=\"scroll\"><table class=\"lb sortable\" "
             f"id=\"{table_id(t)}\"><thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
             f"<ul class=\"notes\">{notes}</ul>")
 
@@ -225,8 +229,23 @@ def _caption(run: Run, scene_id: str) -> str:
     return ", ".join(parts)
 
 
+_STATUS_TEXT = {"error": "failed", "timeout": "timed out", "missing": "not in this run"}
+
+
+def _placeholder(run: Run, scene_id: str) -> str:
+    status = run.status(scene_id)
+    what = _STATUS_TEXT.get(status, status) if status != "ok" else "no stored image"
+    rec = run.per_scene.get(scene_id) or {}
+    err = rec.get("error") or {}
+    why = f" ({err.get('type')})" if status in ("error", "timeout") and err.get("type") else ""
+    cap = f"{run.label}: {what}{why}"
+    return (f"<td class=\"method missing\" data-status=\"{html.escape(status)}\"><div class=\"ph\">"
+            f"{html.escape(what + why)}</div><figcaption>{html.escape(cap)}</figcaption></td>")
+
+
 def _grid_html(runs: list[Run], scenes: list[str] | None, data_dir: Path | None, n_default: int) -> str:
     ds = runs[0].dataset
+    gid = "-".join(_slug(x) for x in runs[0].group)
     if scenes:
         chosen = [s for s in scenes if any(s in r.per_scene for r in runs)]
     else:
@@ -251,8 +270,12 @@ def _grid_html(runs: list[Run], scenes: list[str] | None, data_dir: Path | None,
             continue
         valid = gt_mask if gt_mask is not None else (events > 0) if events is not None else None
         crop = choose_crop(ref.astype(np.float64) / 255.0, valid)
-        for img, cap, cls in [(gt, "ground truth", "gt"), (events, "accumulated events", "events")] + [
-                (img, f"{r.label}: {_caption(r, sid)}", "method") for r, img in zip(runs, recons)]:
+        for k, (img, cap, cls) in enumerate([(gt, "ground truth", "gt"), (events, "accumulated events", "events")]
+                                            + [(img, f"{r.label}: {_caption(r, sid)}", "method")
+                                               for r, img in zip(runs, recons)]):
+            if cls == "method" and img is None:
+                cells.append(_placeholder(runs[k - 2], sid))
+                continue
             if img is None or img.shape != ref.shape:
                 cells.append(f"<td class=\"{cls}\"><figcaption>{html.escape(cap)}: not available</figcaption></td>")
                 continue
@@ -262,7 +285,7 @@ def _grid_html(runs: list[Run], scenes: list[str] | None, data_dir: Path | None,
                          f"src=\"{_png_uri(zoom)}\"><figcaption>{html.escape(cap)}</figcaption></figure></td>")
         rows.append("<tr>" + "".join(cells) + "</tr>")
     return (f"<h3>Qualitative comparison</h3><p class=\"meta\">red box: the crop enlarged below each "
-            f"panorama</p>\n<div class=\"scroll\"><table class=\"grid\" id=\"grid-{_slug(ds)}\">{head}\n"
+            f"panorama</p>\n<div class=\"scroll\"><table class=\"grid\" id=\"grid-{gid}\">{head}\n"
             + "\n".join(rows) + "</table></div>")
 
 
@@ -294,10 +317,11 @@ def render_html(runs: list[Run], scenes: list[str] | None = None, data_dir: str 
         raise PanoScanError("no results to show")
     tables = build_tables(runs)
     body = [f"<h1>{html.escape(title)}</h1>"]
-    for ds in sorted({r.dataset for r in runs}):
-        group = [r for r in runs if r.dataset == ds]
-        body.append(f"<h2>{html.escape(ds)}</h2>")
-        body += [_table_html(t) for t in tables if t.dataset == ds]
+    for key in sorted({r.group for r in runs}):
+        group = [r for r in runs if r.group == key]
+        ds, split, alignment = key
+        body.append(f"<h2>{html.escape(ds)}: split {html.escape(split)}, alignment {html.escape(alignment)}</h2>")
+        body += [_table_html(t) for t in tables if (t.dataset, t.split, t.alignment) == key]
         body.append(_grid_html(group, scenes, Path(data_dir) if data_dir else None, grid_scenes))
         body.append("<h3>Runs</h3>" + _meta_html(group))
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"

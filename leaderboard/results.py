@@ -15,33 +15,42 @@ from panoscan.errors import PanoScanError
 
 __all__ = ["Run", "load_runs", "SUPPORTED_SCHEMA"]
 
-#: The newest summary schema this leaderboard reads.
-SUPPORTED_SCHEMA = 1
+#: The newest summary schema this leaderboard reads (2: RESULTS/<dataset>/<split>/<label>/).
+SUPPORTED_SCHEMA = 2
 
 
 @dataclass
 class Run:
-    """One method's run on one dataset, as read from its ``summary.json``.
+    """One method's run on one split of a dataset, as read from its ``summary.json``.
 
     Attributes:
         dataset: the dataset's name.
         label: the row name (the method's name unless the run was labelled).
+        split: the split the run scored (``?`` when an old summary does not say).
+        alignment: the alignment before full-reference metrics (``none`` when an old summary does not say).
         method: the method record (name, version, config, uses_gt_poses, requires).
         specs: metric name -> {kind, higher_is_better, range, unit}.
         scenes: scene ids of the run, in order.
         per_scene: scene id -> {status, metrics, timings, peak_memory_mb, reconstruction, error}.
-        dir: the run's folder (reconstructions/ is inside, the dataset's _scenes/ beside it).
+        dir: the run's folder (reconstructions/ is inside, the dataset's _scenes/ two levels up).
         summary: the raw summary.
     """
 
     dataset: str
     label: str
+    split: str
+    alignment: str
     method: dict[str, Any]
     specs: dict[str, dict[str, Any]]
     scenes: list[str]
     per_scene: dict[str, dict[str, Any]]
     dir: Path
     summary: dict[str, Any] = field(repr=False, default_factory=dict)
+
+    @property
+    def group(self) -> tuple[str, str, str]:
+        """``(dataset, split, alignment)``: only runs of one group share a table."""
+        return self.dataset, self.split, self.alignment
 
     @property
     def uses_gt_poses(self) -> bool:
@@ -64,17 +73,29 @@ class Run:
                 out.append(float(v))
         return out
 
+    def status(self, scene_id: str) -> str:
+        """The scene's status in this run: ``ok``, ``error``, ``timeout``, or ``missing`` (not in the run)."""
+        rec = self.per_scene.get(scene_id)
+        return "missing" if rec is None else str(rec.get("status", "error"))
+
     def image(self, scene_id: str) -> Path | None:
-        """The stored 8-bit reconstruction of a scene, when it exists."""
+        """The stored 8-bit reconstruction of a scene of this run that succeeded, when the file exists.
+
+        Scenes that failed or are not in the run have none, even when an older file lies in the folder.
+        """
         rec = self.per_scene.get(scene_id) or {}
         rel = (rec.get("reconstruction") or {}).get("luma")
-        path = self.dir / rel if rel else self.dir / "reconstructions" / f"{scene_id}.png"
+        if rec.get("status") != "ok" or not rel:
+            return None
+        path = self.dir / rel
         return path if path.is_file() else None
 
     @property
     def scenes_dir(self) -> Path:
         """The dataset's shared folder of per-scene images (ground truth, event image)."""
-        return self.dir.parent / "_scenes"
+        if int(self.summary.get("schema_version") or 1) >= 2:
+            return self.dir.parent.parent / "_scenes"  # RESULTS/<dataset>/<split>/<label>
+        return self.dir.parent / "_scenes"  # schema 1: RESULTS/<dataset>/<label>
 
 
 def _find_summaries(path: Path) -> list[Path]:
@@ -85,8 +106,8 @@ def _find_summaries(path: Path) -> list[Path]:
     found = sorted(p for p in path.rglob("summary.json")
                    if not any(part.startswith(("_", ".")) for part in p.relative_to(path).parts[:-1]))
     if not found:
-        raise PanoScanError(f"{path}: no summary.json found (expected RESULTS/<dataset>/<method>/summary.json "
-                            "written by `panoscan bench`)")
+        raise PanoScanError(f"{path}: no summary.json found (expected RESULTS/<dataset>/<split>/<label>/"
+                            "summary.json written by `panoscan bench`)")
     return found
 
 
@@ -114,8 +135,10 @@ def _read(path: Path) -> Run:
             except (OSError, json.JSONDecodeError):
                 rec["error"] = next((f for f in s.get("failures", []) if f.get("scene_id") == sid), None)
     label = str(s.get("label") or s["method"].get("name"))
-    return Run(dataset=str(s["dataset"]), label=label, method=dict(s["method"]), specs=dict(s["metric_specs"]),
-               scenes=list(s["scenes"]), per_scene=per_scene, dir=path.parent, summary=s)
+    return Run(dataset=str(s["dataset"]), label=label, split=str(s.get("split") or "?"),
+               alignment=str(s.get("alignment") or "none"), method=dict(s["method"]),
+               specs=dict(s["metric_specs"]), scenes=list(s["scenes"]), per_scene=per_scene, dir=path.parent,
+               summary=s)
 
 
 def load_runs(paths: list[str | Path] | tuple[str | Path, ...]) -> list[Run]:
@@ -123,17 +146,17 @@ def load_runs(paths: list[str | Path] | tuple[str | Path, ...]) -> list[Run]:
 
     Raises:
         PanoScanError: a path holds no summary, a summary is unreadable or newer than supported, or two
-            summaries claim the same dataset and label.
+            summaries claim the same dataset, split, alignment and label.
     """
     if not paths:
         raise PanoScanError("no results path given")
-    runs: dict[tuple[str, str], Run] = {}
+    runs: dict[tuple[str, str, str, str], Run] = {}
     for p in paths:
         for sp in _find_summaries(Path(p)):
             run = _read(sp)
-            key = (run.dataset, run.label)
+            key = (*run.group, run.label)
             if key in runs and runs[key].dir.resolve() != run.dir.resolve():
-                raise PanoScanError(f"two runs of {run.label!r} on {run.dataset!r}: {runs[key].dir} and {run.dir} "
-                                    "(give one of them)")
+                raise PanoScanError(f"two runs of {run.label!r} on {run.dataset!r}, split {run.split!r}, alignment "
+                                    f"{run.alignment!r}: {runs[key].dir} and {run.dir} (give one of them)")
             runs[key] = run
-    return sorted(runs.values(), key=lambda r: (r.dataset, r.label))
+    return sorted(runs.values(), key=lambda r: (*r.group, r.label))

@@ -1,6 +1,8 @@
 """Leaderboard tables from result files: Markdown, CSV and LaTeX (booktabs); HTML lives in :mod:`.html`.
 
-Tables (one set per dataset):
+Tables (one set per dataset, split and alignment: runs on different splits or alignments never share a
+table; each table's title names all three and its last note is a provenance line: panoscan version, git
+hash and date of the runs):
 
 - one per metric kind that the runs recorded: ``full_reference`` (Table 1 of the paper: methods x PSNR /
   SSIM / LPIPS), ``reference_free`` and ``trajectory`` (shown only when some value exists); columns with
@@ -19,6 +21,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +29,8 @@ from leaderboard.results import Run
 from panoscan.errors import PanoScanError, unknown_name
 
 __all__ = ["Cell", "Column", "Table", "metric_table", "timing_table", "build_tables", "per_scene_rows",
-           "to_markdown", "to_latex", "to_csv", "per_scene_csv", "render", "FORMATS", "KIND_TITLES"]
+           "to_markdown", "to_latex", "to_csv", "per_scene_csv", "render", "FORMATS", "KIND_TITLES",
+           "provenance_line"]
 
 FORMATS: tuple[str, ...] = ("md", "csv", "latex", "html")
 KIND_TITLES: dict[str, str] = {
@@ -70,7 +74,7 @@ class Cell:
 
 @dataclass
 class Table:
-    """A titled table for one dataset."""
+    """A titled table for one dataset, split and alignment; ``provenance`` is also its last note."""
 
     key: str
     title: str
@@ -78,6 +82,39 @@ class Table:
     columns: list[Column]
     rows: list[list[Cell]]
     notes: list[str] = field(default_factory=list)
+    split: str = "?"
+    alignment: str = "none"
+    provenance: str = ""
+
+    @property
+    def heading(self) -> str:
+        """``<dataset>, split <split>, alignment <alignment>: <title>``."""
+        return f"{self.dataset}, split {self.split}, alignment {self.alignment}: {self.title}"
+
+
+def _one_group(runs: list[Run]) -> tuple[str, str, str]:
+    """The (dataset, split, alignment) of runs that may share a table.
+
+    Raises:
+        PanoScanError: the runs are of different datasets, splits or alignments.
+    """
+    groups = sorted({r.group for r in runs})
+    if len(groups) > 1:
+        raise PanoScanError("runs of different datasets, splits or alignments cannot share a table: "
+                            + "; ".join(f"{d}/{s} (alignment {a})" for d, s, a in groups))
+    return groups[0]
+
+
+def provenance_line(runs: list[Run]) -> str:
+    """Where a table's numbers come from: dataset, split, alignment, panoscan version(s), git hash(es), dates."""
+    ds, split, alignment = _one_group(runs)
+    provs = [r.summary.get("provenance") or {} for r in runs]
+    versions = sorted({str(p.get("panoscan_version") or "?") for p in provs})
+    hashes = sorted({str(p.get("git_hash") or "?")[:12] for p in provs})
+    dates = sorted({str(p.get("created") or "?") for p in provs})
+    when = dates[0] if len(dates) == 1 else f"{dates[0]} to {dates[-1]}"
+    return (f"provenance: dataset {ds}, split {split}, alignment {alignment}; panoscan {', '.join(versions)}, "
+            f"git {', '.join(hashes)}; runs of {when}")
 
 
 def _decimals(means: list[float | None]) -> int:
@@ -135,6 +172,7 @@ def metric_table(runs: list[Run], kind: str) -> Table | None:
     """
     if not runs:
         return None
+    ds, split, alignment = _one_group(runs)
     names, specs = _metric_names(runs, kind)
     names.sort(key=lambda n: not specs[n].get("higher_is_better"))  # stable: higher-is-better columns first
     if not names:
@@ -171,8 +209,9 @@ def metric_table(runs: list[Run], kind: str) -> Table | None:
     if partial:
         notes.append("metric missing on some scenes (a metric error, recorded per scene): " + "; ".join(partial))
     notes += _failure_notes(runs)
-    return Table(key=kind, title=KIND_TITLES.get(kind, kind), dataset=runs[0].dataset, columns=columns,
-                 rows=rows, notes=notes)
+    prov = provenance_line(runs)
+    return Table(key=kind, title=KIND_TITLES.get(kind, kind), dataset=ds, columns=columns, rows=rows,
+                 notes=notes + [prov], split=split, alignment=alignment, provenance=prov)
 
 
 def _failure_notes(runs: list[Run]) -> list[str]:
@@ -208,6 +247,7 @@ def timing_table(runs: list[Run]) -> Table | None:
     """The Table-3 style timing table (seconds per scene, peak memory in MiB) for runs of one dataset."""
     if not runs:
         return None
+    ds, split, alignment = _one_group(runs)
     stages: list[str] = []
     for run in runs:
         for rec in run.per_scene.values():
@@ -239,15 +279,16 @@ def timing_table(runs: list[Run]) -> Table | None:
              "recorded in each summary"]
     if any(r.uses_gt_poses for r in runs):
         notes.append("† uses ground-truth poses")
-    return Table(key="timing", title="Run time and memory", dataset=runs[0].dataset, columns=columns,
-                 rows=rows, notes=notes)
+    prov = provenance_line(runs)
+    return Table(key="timing", title="Run time and memory", dataset=ds, columns=columns, rows=rows,
+                 notes=notes + [prov], split=split, alignment=alignment, provenance=prov)
 
 
 def build_tables(runs: list[Run]) -> list[Table]:
-    """Every table, dataset by dataset (metric kinds first, then timing)."""
+    """Every table, group by group of (dataset, split, alignment) (metric kinds first, then timing)."""
     out: list[Table] = []
-    for ds in sorted({r.dataset for r in runs}):
-        group = [r for r in runs if r.dataset == ds]
+    for key in sorted({r.group for r in runs}):
+        group = [r for r in runs if r.group == key]
         kinds = list(_KIND_ORDER) + sorted({s.get("kind") for r in group for s in r.specs.values()
                                             if s.get("kind") not in _KIND_ORDER})
         for kind in kinds:
@@ -271,7 +312,8 @@ def per_scene_rows(runs: list[Run]) -> tuple[list[str], list[list[Any]]]:
                     metrics.append(n)
     for run in runs:
         metrics += [n for n in run.specs if n not in metrics]
-    header = ["dataset", "method", "gt_poses", "scene_id", "status", *metrics, "setup_s", "end_to_end_s",
+    header = ["dataset", "split", "alignment", "method", "gt_poses", "scene_id", "status", *metrics, "setup_s",
+              "end_to_end_s",
               "event_io_s", "peak_memory_mb", "error_type", "error_message"]
     rows = []
     for run in runs:
@@ -280,7 +322,8 @@ def per_scene_rows(runs: list[Run]) -> tuple[list[str], list[list[Any]]]:
             m = rec.get("metrics") or {}
             tim = rec.get("timings") or {}
             err = rec.get("error") or {}
-            rows.append([run.dataset, run.label, int(run.uses_gt_poses), sid, rec.get("status", "error"),
+            rows.append([run.dataset, run.split, run.alignment, run.label, int(run.uses_gt_poses), sid,
+                         rec.get("status", "error"),
                          *[m.get(n) for n in metrics], tim.get("setup_s"), tim.get("end_to_end_s"),
                          tim.get("event_io_s"), rec.get("peak_memory_mb"), err.get("type"),
                          (err.get("message") or "").splitlines()[0] if err.get("message") else None])
@@ -322,12 +365,23 @@ def _header_text(col: Column, fmt: str) -> str:
     return col.text + unit + arrow
 
 
+def _rendered() -> str:
+    from panoscan._version import __version__
+    from panoscan.provenance import git_hash, utc_now
+
+    return f"rendered {utc_now()} by panoscan {__version__} (git {git_hash()[:12]})"
+
+
 def to_markdown(tables: list[Table]) -> str:
-    """All tables as GitHub Markdown (best in bold, † for ground-truth-pose methods)."""
-    parts = []
+    """All tables as GitHub Markdown (best in bold, † for ground-truth-pose methods).
+
+    Each table ends with its notes, the last being its provenance line; the document starts with an HTML
+    comment saying when and by which panoscan it was rendered.
+    """
+    parts = [f"<!-- PanoScan leaderboard, {_rendered()} -->"] if tables else []
     for t in tables:
         head = [_header_text(c, "md") for c in t.columns]
-        lines = [f"### {t.dataset}: {t.title}", "", "| " + " | ".join(head) + " |",
+        lines = [f"### {t.heading}", "", "| " + " | ".join(head) + " |",
                  "|" + "|".join(":---" if not c.numeric else "---:" for c in t.columns) + "|"]
         for row in t.rows:
             cells = []
@@ -352,11 +406,12 @@ def _tex(s: str) -> str:
 
 def to_latex(tables: list[Table]) -> str:
     """All tables as LaTeX ``table`` environments with booktabs rules (the preamble needs booktabs)."""
-    parts = ["% PanoScan leaderboard; needs \\usepackage{booktabs}"]
+    parts = [f"% PanoScan leaderboard; needs \\usepackage{{booktabs}}; {_rendered()}"]
     for t in tables:
         spec = "".join("r" if c.numeric else "l" for c in t.columns)
-        lines = [r"\begin{table}[t]", r"\centering", rf"\caption{{{_tex(t.dataset)}: {_tex(t.title)}}}",
-                 rf"\label{{tab:{_tex(t.dataset).replace(chr(92), '')}-{t.key}}}".replace("_", "-"),
+        label = "-".join(re.sub(r"[^A-Za-z0-9]+", "-", x) for x in (t.dataset, t.split, t.alignment, t.key))
+        lines = [f"% {t.provenance}".replace("\n", " "), r"\begin{table}[t]", r"\centering",
+                 rf"\caption{{{_tex(t.heading)}}}", rf"\label{{tab:{label}}}",
                  rf"\begin{{tabular}}{{{spec}}}", r"\toprule",
                  " & ".join(_header_text(c, "latex") for c in t.columns) + r" \\", r"\midrule"]
         for row in t.rows:
@@ -381,9 +436,9 @@ def to_csv(table: Table) -> str:
     for c in table.columns:
         name = c.text + (f" [{c.unit}]" if c.unit else "")
         head += [name, f"{name} std"] if c.numeric and c.better else [name]
-    w.writerow(["dataset", *head, "best"])
+    w.writerow(["dataset", "split", "alignment", *head, "best"])
     for row in table.rows:
-        out: list[Any] = [table.dataset]
+        out: list[Any] = [table.dataset, table.split, table.alignment]
         best = []
         for col, c in zip(table.columns, row):
             if not col.numeric:

@@ -1,13 +1,19 @@
 """Benchmark a registered method on a split of a dataset and write the result files.
 
 Each scene runs in its own child process (``--workers`` at a time, ``--timeout`` seconds each); it is scored
-with every applicable registered metric and written to RESULTS/<dataset>/<method>/<scene_id>.json, with a
-summary.json per run. A rerun skips scenes already scored with the same method, configuration, alignment and
-metric set.
+with every applicable registered metric and written to RESULTS/<dataset>/<split>/<label>/<scene_id>.json
+(label: the method's name, +@<alignment> unless the alignment is none), with its full-precision
+reconstruction in reconstructions/<scene_id>.npz and a summary.json covering every scene of the split
+scored with this configuration (a --scenes run adds to it). A rerun skips scenes already scored with the
+same method, configuration, alignment and metric set; a scene whose metric failed (or scored with another
+alignment or metric set) is scored again from its stored reconstruction without running the method.
+--rescore scores every stored reconstruction again; --force runs the method on every scene again.
 
-Exit status: 0 when the run completed, even if some scenes failed: failures and time-outs are recorded
-in the result files and listed at the end (and in --json). With --strict, any failed scene makes the exit
-status 3. Bad arguments (unknown method, metric or scene, a folder that is not a dataset) exit with 1.
+Exit status: 0 when the run completed, even if some scenes failed: a benchmark run's product is its
+result files, and failures and time-outs are recorded there and listed at the end on stderr (also with
+--quiet and --json), with the first error of each failing metric. With --strict, any failed scene makes the
+exit status 3. Bad arguments (unknown method, metric or scene, a folder that is not a dataset, an empty
+split) exit with 1.
 
 Examples:
   panoscan bench --method accumulate --data demo-output/dataset
@@ -19,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 from panoscan.commands._out import emit, table
 
@@ -48,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label", default=None, help="results folder / leaderboard row name (default: method)")
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="thread count (OMP/MKL/Numba) of each scene's process")
+    p.add_argument("--rescore", action="store_true",
+                   help="score every stored reconstruction again without running the method")
+    p.add_argument("--force", action="store_true", help="run the method on every scene again")
     p.add_argument("--strict", action="store_true", help=f"exit {EXIT_FAILURES} when any scene failed")
 
 
@@ -61,12 +71,15 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark."""
     from benchmark.harness import run_benchmark
     from panoscan.config import parse_overrides
+    from panoscan.errors import PanoScanError
 
+    if args.rescore and args.force:
+        raise PanoScanError("--rescore and --force exclude each other (--force reruns and scores everything)")
     result = run_benchmark(args.method, args.data, split=args.split, scene_ids=args.scenes,
                            method_args=parse_overrides(args.method_arg), workers=args.workers,
                            timeout_s=args.timeout, out_dir=args.out, metrics=args.metrics,
                            alignment=args.alignment, label=args.label, threads=args.threads,
-                           progress=not (args.quiet or args.json))
+                           progress=not (args.quiet or args.json), rescore=args.rescore, force=args.force)
     s = result.summary
     c = s["counts"]
     rows, not_applicable = [], []
@@ -79,20 +92,37 @@ def run(args: argparse.Namespace) -> int:
         rows.append([name, _fmt(agg["mean"]), _fmt(agg["std"]), str(agg["n"]), str(agg["n_failed"]),
                      f"{arrow} is better", spec["kind"]])
     tim = s["timing"]
-    text = [f"{s['label']} on {s['dataset']}/{s['split']}: {c['ok']}/{c['total']} scenes ok, "
-            f"{c['error']} failed, {c['timeout']} timed out, {c['skipped']} skipped (already scored)"]
+    text = [f"{s['label']} on {s['dataset']}/{s['split']} (alignment {s['alignment']}): {c['ok']}/{c['total']} "
+            f"scenes ok, {c['error']} failed, {c['timeout']} timed out, {c['skipped']} skipped (already scored), "
+            f"{c.get('rescored', 0)} scored again from stored reconstructions"]
+    if s.get("not_run") or s.get("stale"):
+        text.append(f"not in this summary: {len(s.get('not_run', []))} scenes of the split never run, "
+                    f"{len(s.get('stale', []))} with results of another configuration")
     if rows:
         text += ["", table(rows, ["metric", "mean", "std", "n", "n failed", "direction", "kind"])]
     text += ["", f"end-to-end {_fmt(tim['end_to_end_s']['mean'])} s/scene (mean), peak memory "
                  f"{_fmt(tim['peak_memory_mb']['max'])} MiB (max)"]
     if not_applicable:
         text += ["", "not applicable to these scenes: " + ", ".join(not_applicable)]
-    if s["metrics_unavailable"]:
-        text += ["", "metrics not available: " + "; ".join(f"{k} ({v})" for k, v in
-                                                        s["metrics_unavailable"].items())]
-    if s["failures"]:
-        text += ["", f"FAILED SCENES ({len(s['failures'])}):"]
-        text += [f"  {f['scene_id']}: {f['status']}: {f['type']}: {f['message']}" for f in s["failures"]]
     text += ["", f"results: {result.method_dir}  (summary: {result.summary_path})"]
     emit(args, {"summary_path": str(result.summary_path), **s}, "\n".join(text))
+    problems = _problems(s)
+    if problems:  # always, also with --quiet / --json: failures must not go unseen
+        print("\n".join(problems), file=sys.stderr)
     return EXIT_FAILURES if (args.strict and s["failures"]) else 0
+
+
+def _problems(s: dict) -> list[str]:
+    """The lines for stderr: failed scenes, failing metrics (first error each), unavailable metrics."""
+    out = []
+    if s["failures"]:
+        out.append(f"FAILED SCENES ({len(s['failures'])}):")
+        out += [f"  {f['scene_id']}: {f['status']}: {f['type']}: {f['message']}" for f in s["failures"]]
+    mf = s.get("metric_failures") or {}
+    if mf:
+        out.append(f"FAILED METRICS ({len(mf)}; the scenes are scored again on the next run):")
+        out += [f"  {name}: failed on {e['n']} scene(s), first on {e['scene_id']}: {e['message']}"
+                for name, e in mf.items()]
+    if s.get("metrics_unavailable"):
+        out.append("metrics not available: " + "; ".join(f"{k} ({v})" for k, v in s["metrics_unavailable"].items()))
+    return out

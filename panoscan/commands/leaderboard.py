@@ -1,14 +1,16 @@
 """Turn benchmark results into leaderboard tables: Markdown, CSV (per scene), LaTeX or one HTML page.
 
-RESULTS may be a results root (every RESULTS/<dataset>/<method>/summary.json below it), a dataset or method
-folder, or summary files. Tables: one per metric kind recorded (full-reference as in the paper's Table 1,
+RESULTS may be a results root (every RESULTS/<dataset>/<split>/<label>/summary.json below it), a dataset,
+split or run folder, or summary files. Runs are grouped by (dataset, split, alignment): each group gets its
+own tables, never mixed. Tables: one per metric kind recorded (full-reference as in the paper's Table 1,
 reference-free, trajectory), best of each column marked by the metric's direction, methods that use
 ground-truth poses marked with a dagger, failures and time-outs counted; and a timing table (Table 3).
+Every table carries a provenance line (dataset, split, alignment, panoscan version, git hash, run dates).
 The HTML page is self-contained (sortable tables, a qualitative grid with zoomed crops).
 
 Examples:
   panoscan leaderboard results
-  panoscan leaderboard results/demo --format latex --out table.tex
+  panoscan leaderboard results/demo/test --format latex --out table.tex
   panoscan leaderboard results --format html --out leaderboard.html --data demo-output/dataset --scenes s0003
 """
 

@@ -10,7 +10,7 @@ import pytest
 from scipy.ndimage import binary_dilation
 
 from benchmark import Method, Reconstruction, ReconstructionError, Scene
-from benchmark.api import GTPoseAccessError, timer
+from benchmark.api import GT_POSE_ATTRS, PUBLIC_ATTRS, GTPoseAccessError, timer
 from benchmark.testing import PeekingMethod, make_tiny_dataset
 from panoscan import registry
 from panoscan.errors import PanoScanError
@@ -96,6 +96,74 @@ def test_gt_pose_access_is_refused_without_declaration(tiny):
         assert scene.rotations_at(t[:3]).shape == (3, 3, 3)
 
 
+def _leaves(value, seen=None):
+    """Every dict, list and array inside a value (camera-like objects through to_dict / __dict__)."""
+    seen = [] if seen is None else seen
+    if hasattr(value, "to_dict") and callable(value.to_dict):
+        value = value.to_dict()
+    elif hasattr(value, "__dict__") and not isinstance(value, type):
+        value = dict(vars(value))
+    seen.append(value)
+    if isinstance(value, dict):
+        for k, v in value.items():
+            seen.append(k)
+            _leaves(v, seen)
+    elif isinstance(value, (list, tuple)):
+        for v in value:
+            _leaves(v, seen)
+    return seen
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        return a.shape == b.shape and a.size > 1 and np.allclose(a, b)
+    try:
+        return bool(a == b)
+    except Exception:
+        return False
+
+
+def test_scene_without_gt_poses_hides_scan_trajectory_and_ground_truth(tiny):
+    """No public attribute of a non-GT method's Scene holds scan parameters, generation config or GT."""
+    path, _ = tiny
+    with SceneFile(path) as f:
+        raw = f.attrs
+        t_us, q = f.trajectory
+        gt, gm = f.gt_luma, f.gt_mask
+    secrets = {k: raw[k] for k in ("scan", "scan_preset", "generate_config", "simulator", "seed", "source",
+                                   "scene_index", "git_hash", "created")}
+    assert isinstance(secrets["scan"], dict) and secrets["scan"]["params"]  # the tiny scene carries them
+    with Scene(path, pano_shape=PANO, allow_gt_poses=False) as scene:
+        assert set(scene.attrs) <= set(PUBLIC_ATTRS) and scene.attrs["scene_id"] == "tiny0000"
+        scene.attrs["split"] = "changed"  # a copy
+        assert scene.attrs["split"] == "test"
+        visible = []
+        for name in dir(scene):
+            if name.startswith("_"):
+                continue
+            try:
+                value = getattr(scene, name)
+            except GTPoseAccessError:
+                continue
+            if callable(value):
+                if name == "rotations_at":
+                    with pytest.raises(GTPoseAccessError):
+                        value(t_us[:2])
+                continue
+            visible += _leaves(value)
+    for name, secret in secrets.items():
+        if isinstance(secret, (dict, list, str)):  # small numbers (an index, a seed) may match by chance
+            assert not any(_same(v, secret) for v in visible), name
+        assert name not in [v for v in visible if isinstance(v, str)], name  # nor under its key
+    for array in (t_us, q, gt, gm):
+        assert not any(_same(v, array) for v in visible)
+    # a GT-pose method sees the scan too, but still no generation config, seed or source
+    with Scene(path, pano_shape=PANO, allow_gt_poses=True) as scene:
+        assert set(scene.attrs) <= set(PUBLIC_ATTRS + GT_POSE_ATTRS) and scene.attrs["scan"] == secrets["scan"]
+        assert "generate_config" not in scene.attrs and "seed" not in scene.attrs
+
+
 def test_scene_exposes_events_and_calibration(tiny):
     path, _ = tiny
     with Scene(path, pano_shape=PANO) as scene, SceneFile(path) as f:
@@ -117,7 +185,10 @@ def test_accumulate_is_an_event_image_of_the_scan(tiny):
     path, gt_mask = tiny
     cls = registry.get("methods", "accumulate")
     with Scene(path, pano_shape=PANO, allow_gt_poses=True) as scene:
-        out = cls().reconstruct(scene).validated(PANO)
+        recon = cls().reconstruct(scene)
+        out = recon.validated(PANO)
+        assert recon.extra["events_mapped"] == scene.num_events  # events, not pixels
+        assert recon.extra["pixels_with_events"] == int((out.luma > 0).sum()) < scene.num_events
         out_ev = cls({"mask": "events"}).reconstruct(scene).validated(PANO)
         signed = cls({"signed": True}).reconstruct(scene).validated(PANO)
     inter = (out.mask & gt_mask).sum() / (out.mask | gt_mask).sum()

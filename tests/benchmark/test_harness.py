@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 from benchmark.harness import RESULT_SCHEMA_VERSION, run_benchmark
 from benchmark.images import read_png
-from benchmark.testing import make_tiny_dataset, register_test_methods, unregister_test_methods
+from benchmark.testing import FLAKY_ENV, make_tiny_dataset, register_test_methods, unregister_test_methods
 from panoscan import registry
 from panoscan.cli import main
 from panoscan.errors import PanoScanError, UnknownNameError
@@ -23,7 +24,8 @@ FAST = ["test-mae", "test-traj"]
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     register_test_methods()
-    yield make_tiny_dataset(tmp_path_factory.mktemp("data"), n_scenes=2, seed=3, real=(1,))
+    # tiny0000, tiny0001 (real) in test; tiny0002 in val; train is empty
+    yield make_tiny_dataset(tmp_path_factory.mktemp("data"), n_scenes=3, seed=3, real=(1,), val=(2,))
     unregister_test_methods()
 
 
@@ -34,9 +36,9 @@ def _read(path):
 def test_failing_method_is_recorded_and_the_run_goes_on(data, tmp_path):
     r = run_benchmark("test-fail", data, out_dir=tmp_path, metrics=FAST)
     s = r.summary
-    assert s["counts"] == {"total": 2, "ok": 0, "error": 2, "timeout": 0, "skipped": 0}
+    assert s["counts"] == {"total": 2, "ok": 0, "error": 2, "timeout": 0, "skipped": 0, "rescored": 0}
     assert [f["scene_id"] for f in s["failures"]] == ["tiny0000", "tiny0001"]
-    rec = _read(tmp_path / "tiny" / "test-fail" / "tiny0001.json")
+    rec = _read(tmp_path / "tiny" / "test" / "test-fail" / "tiny0001.json")
     assert rec["status"] == "error"
     assert rec["error"]["type"] == "ValueError"
     assert rec["error"]["message"] == "deliberate failure on tiny0001"
@@ -54,7 +56,7 @@ def test_timeout_kills_the_method_and_is_recorded(data, tmp_path):
     assert wall < 30  # killed, not waited for (a method sleeping 60 s)
     s = r.summary
     assert s["counts"]["timeout"] == 2 and s["counts"]["ok"] == 0
-    rec = _read(tmp_path / "tiny" / "test-slow" / "tiny0000.json")
+    rec = _read(tmp_path / "tiny" / "test" / "test-slow" / "tiny0000.json")
     assert rec["status"] == "timeout" and rec["error"]["type"] == "Timeout"
     assert "1 s" in rec["error"]["message"]
     assert rec["method"]["config"] == {"seconds": 60.0}
@@ -73,7 +75,7 @@ def test_contract_breaches_are_recorded(data, tmp_path):
 def test_rerun_skips_scored_scenes_with_the_same_key(data, tmp_path):
     r1 = run_benchmark("gray", data, out_dir=tmp_path, metrics=FAST)
     assert r1.summary["counts"]["skipped"] == 0 and r1.ok
-    scene_json = tmp_path / "tiny" / "gray" / "tiny0000.json"
+    scene_json = tmp_path / "tiny" / "test" / "gray" / "tiny0000.json"
     before = scene_json.read_text()
     r2 = run_benchmark("gray", data, out_dir=tmp_path, metrics=FAST)
     assert r2.summary["counts"]["skipped"] == 2 and r2.summary["counts"]["ok"] == 2
@@ -93,7 +95,7 @@ def test_rerun_skips_scored_scenes_with_the_same_key(data, tmp_path):
 
 def test_scoring_uses_gt_mask_and_method_mask_and_stage_timings(data, tmp_path):
     r = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=FAST + ["test-valid"])
-    mdir = tmp_path / "tiny" / "test-staged"
+    mdir = tmp_path / "tiny" / "test" / "test-staged"
     for sid in ("tiny0000", "tiny0001"):
         rec = _read(mdir / f"{sid}.json")
         assert rec["status"] == "ok", rec["error"]
@@ -127,8 +129,8 @@ def test_metric_applicability_by_kind(data, tmp_path):
     assert s["metric_specs"]["test-mae"] == {"kind": "full_reference", "higher_is_better": False,
                                              "range": [0.0, 1.0], "unit": "", "requires": []}
     kinds = {n: sp["kind"] for n, sp in s["metric_specs"].items()}
-    synthetic = _read(tmp_path / "tiny" / "test-echo" / "tiny0000.json")["metrics"]
-    real = _read(tmp_path / "tiny" / "test-echo" / "tiny0001.json")["metrics"]
+    synthetic = _read(tmp_path / "tiny" / "test" / "test-echo" / "tiny0000.json")["metrics"]
+    real = _read(tmp_path / "tiny" / "test" / "test-echo" / "tiny0001.json")["metrics"]
     assert not any(kinds[n] == "reference_free" for n in synthetic)
     assert real["test-valid"] == 1.0
     assert {n for n in real if kinds[n] == "reference_free"} == {n for n in kinds if kinds[n] == "reference_free"}
@@ -139,8 +141,9 @@ def test_metric_applicability_by_kind(data, tmp_path):
 def test_result_schema(data, tmp_path):
     r = run_benchmark("accumulate", data, out_dir=tmp_path, metrics=FAST, alignment="affine")
     assert r.ok, r.failures
-    rec = _read(tmp_path / "tiny" / "accumulate" / "tiny0000.json")
-    for key in ("schema_version", "kind", "dataset", "split", "scene_id", "method", "label", "run_key",
+    assert r.method_dir == tmp_path / "tiny" / "test" / "accumulate@affine"  # default label: +@alignment
+    rec = _read(r.method_dir / "tiny0000.json")
+    for key in ("schema_version", "kind", "dataset", "split", "scene_id", "method", "label", "run_key", "method_key",
                 "alignment", "metric_specs", "status", "error", "metrics", "metric_errors", "timings",
                 "peak_memory_mb", "memory", "reconstruction", "scene", "provenance", "alignment_fit"):
         assert key in rec, key
@@ -175,8 +178,17 @@ def test_peak_memory_is_the_methods_own(data, tmp_path):
 def test_bad_arguments_raise(data, tmp_path):
     with pytest.raises(UnknownNameError, match="did you mean 'gray'"):
         run_benchmark("grey", data, out_dir=tmp_path)
-    with pytest.raises(UnknownNameError, match="tiny0000"):
+    with pytest.raises(UnknownNameError, match=r"scene 'nope' is not in split 'test' .*its scenes: tiny0000, tiny0001"):
         run_benchmark("gray", data, out_dir=tmp_path, scene_ids=["nope"])
+    with pytest.raises(UnknownNameError, match="it is in split 'val'"):
+        run_benchmark("gray", data, out_dir=tmp_path, scene_ids=["tiny0002"])
+    with pytest.raises(PanoScanError, match=r"split 'train' of .* is empty"):
+        run_benchmark("gray", data, split="train", out_dir=tmp_path)
+    (tmp_path / "data.json").write_text("{}")
+    with pytest.raises(PanoScanError, match="is not a folder"):
+        run_benchmark("gray", tmp_path / "data.json", out_dir=tmp_path)
+    with pytest.raises(PanoScanError, match="plain name"):
+        run_benchmark("gray", data, split="../test", out_dir=tmp_path)
     with pytest.raises(PanoScanError, match="no split 'val2'"):
         run_benchmark("gray", data, split="val2", out_dir=tmp_path)
     with pytest.raises(UnknownNameError, match="alignment"):
@@ -194,14 +206,99 @@ def test_cli_bench(data, tmp_path, capsys):
     out = tmp_path / "res"
     code = main(["bench", "--method", "test-fail", "--data", str(data), "--out", str(out),
                  "--metrics", *FAST])
-    text = capsys.readouterr().out
-    assert code == 0
-    assert "FAILED SCENES (2)" in text and "tiny0000: error: ValueError: deliberate failure" in text
+    cap = capsys.readouterr()
+    assert code == 0  # a completed run with recorded failures
+    assert "FAILED SCENES (2)" in cap.err and "tiny0000: error: ValueError: deliberate failure" in cap.err
+    assert "0/2 scenes ok" in cap.out and "FAILED" not in cap.out
     assert main(["bench", "--method", "test-fail", "--data", str(data), "--out", str(out), "--strict",
                  "-q", "--metrics", *FAST]) == 3
+    cap = capsys.readouterr()
+    assert cap.out == "" and "FAILED SCENES (2)" in cap.err  # failures are shown even with --quiet
+    assert main(["bench", "--method", "gray", "--data", str(data), "--out", str(out), "--rescore", "--force"]) == 1
     capsys.readouterr()
     code = main(["bench", "--method", "gray", "--data", str(data), "--out", str(out), "--json",
                  "--metrics", *FAST, "--method-arg", "value=0.4", "--scenes", "tiny0001"])
     js = json.loads(capsys.readouterr().out)
     assert code == 0 and js["counts"]["ok"] == 1 and js["method"]["config"] == {"value": 0.4}
     assert main(["bench", "--method", "nope", "--data", str(data)]) == 1
+
+
+def test_splits_have_their_own_folders_and_the_summary_covers_the_split(data, tmp_path):
+    r_val = run_benchmark("gray", data, split="val", out_dir=tmp_path, metrics=FAST)
+    assert r_val.method_dir == tmp_path / "tiny" / "val" / "gray"
+    assert r_val.summary["scenes"] == ["tiny0002"] and r_val.summary["split"] == "val"
+    r1 = run_benchmark("gray", data, out_dir=tmp_path, metrics=FAST, scene_ids=["tiny0000"])
+    assert r1.method_dir == tmp_path / "tiny" / "test" / "gray"
+    assert r1.summary["scenes"] == ["tiny0000"] and r1.summary["not_run"] == ["tiny0001"]
+    r2 = run_benchmark("gray", data, out_dir=tmp_path, metrics=FAST, scene_ids=["tiny0001"])
+    s = r2.summary
+    assert s["scenes"] == ["tiny0000", "tiny0001"]  # a --scenes run adds to the summary, not shrinks it
+    assert s["counts"]["total"] == 2 and s["counts"]["ok"] == 2 and s["counts"]["skipped"] == 1
+    assert s["requested"] == ["tiny0001"] and s["not_run"] == [] and s["split_scenes"] == 2
+    assert set(s["per_scene"]) == {"tiny0000", "tiny0001"} and s["aggregate"]["test-mae"]["n"] == 2
+    val_summary = _read(tmp_path / "tiny" / "val" / "gray" / "summary.json")
+    assert val_summary["scenes"] == ["tiny0002"]  # the val run is untouched by the test runs
+    # another configuration under the same label: the other scene's result is stale, not mixed in
+    r3 = run_benchmark("gray", data, out_dir=tmp_path, metrics=FAST, scene_ids=["tiny0000"],
+                       method_args={"value": 0.3})
+    assert r3.summary["scenes"] == ["tiny0000"] and r3.summary["stale"] == ["tiny0001"]
+    # another alignment gets its own folder by default
+    r4 = run_benchmark("gray", data, out_dir=tmp_path, metrics=FAST, alignment="affine", scene_ids=["tiny0000"])
+    assert r4.method_dir.name == "gray@affine" and r4.summary["label"] == "gray@affine"
+
+
+def test_failed_metric_is_scored_again_without_rerunning_the_method(data, tmp_path, monkeypatch, capsys):
+    metrics = ["test-mae", "test-flaky"]
+    mdir = tmp_path / "tiny" / "test" / "test-staged"
+    monkeypatch.setenv(FLAKY_ENV, "1")
+    r1 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=metrics, method_args={"seconds": 0.01})
+    assert r1.ok  # a metric failure is not a scene failure
+    rec1 = _read(mdir / "tiny0000.json")
+    assert rec1["metrics"]["test-flaky"] is None and "weights install" in rec1["metric_errors"]["test-flaky"]
+    mf = r1.summary["metric_failures"]["test-flaky"]
+    assert mf["n"] == 2 and mf["scene_id"] == "tiny0000" and "panoscan weights install test-flaky" in mf["message"]
+    npz = mdir / rec1["reconstruction"]["npz"]
+    with np.load(npz) as z:  # the full-precision reconstruction is kept
+        assert z["luma"].dtype == np.float32 and float(z["luma"][0, 0]) == 0.25 and z["mask"].mean() == 0.5
+
+    monkeypatch.delenv(FLAKY_ENV)  # "the weights are installed now"
+    r2 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=metrics, method_args={"seconds": 0.01})
+    assert r2.summary["counts"]["rescored"] == 2 and r2.summary["counts"]["skipped"] == 0
+    assert r2.summary["metric_failures"] == {}
+    rec2 = _read(mdir / "tiny0000.json")
+    assert rec2["metrics"]["test-flaky"] == pytest.approx(0.25) and rec2["metric_errors"] == {}
+    assert rec2["rescored"] is True
+    # the method did not run again: its timings and extras are the first run's
+    assert rec2["timings"]["end_to_end_s"] == rec1["timings"]["end_to_end_s"]
+    assert rec2["timings"]["stages"] == rec1["timings"]["stages"] and rec2["extra"] == rec1["extra"]
+
+    r3 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=metrics, method_args={"seconds": 0.01})
+    assert r3.summary["counts"]["skipped"] == 2 and r3.summary["counts"]["rescored"] == 0
+    # another metric set: scored again from the stored reconstruction, not run
+    r4 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=["test-mae"], method_args={"seconds": 0.01})
+    assert r4.summary["counts"]["rescored"] == 2
+    assert _read(mdir / "tiny0001.json")["timings"]["end_to_end_s"] == r1.records["tiny0001"]["timings"]["end_to_end_s"]
+    r5 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=["test-mae"], method_args={"seconds": 0.01},
+                       rescore=True, scene_ids=["tiny0000"])
+    assert r5.records["tiny0000"]["rescored"] and not r5.records["tiny0000"].get("skipped")
+    assert r5.summary["counts"] == {"total": 2, "ok": 2, "error": 0, "timeout": 0, "skipped": 1, "rescored": 1}
+    r6 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=["test-mae"], method_args={"seconds": 0.01},
+                       force=True)
+    assert r6.summary["counts"]["rescored"] == 0 and r6.summary["counts"]["skipped"] == 0
+    assert r6.records["tiny0000"]["timings"]["end_to_end_s"] != rec1["timings"]["end_to_end_s"]  # run again
+    # a damaged stored reconstruction: the method runs again
+    npz.write_bytes(b"not an npz")
+    r7 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=metrics, method_args={"seconds": 0.01})
+    assert r7.ok and r7.summary["counts"]["rescored"] == 1  # tiny0001 rescored, tiny0000 run
+    assert not r7.records["tiny0000"].get("rescored")
+
+    # the CLI prints each failing metric's first error on stderr, also with --quiet
+    shutil.rmtree(mdir)
+    monkeypatch.setenv(FLAKY_ENV, "1")
+    code = main(["bench", "--method", "test-staged", "--data", str(data), "--out", str(tmp_path), "-q",
+                 "--metrics", *metrics, "--method-arg", "seconds=0.01", "--scenes", "tiny0000"])
+    cap = capsys.readouterr()
+    assert code == 0 and cap.out == ""
+    assert "FAILED METRICS (1" in cap.err
+    assert "test-flaky: failed on 1 scene(s), first on tiny0000: MissingDependencyError: test-flaky weights " \
+           "missing: run panoscan weights install test-flaky" in cap.err

@@ -44,8 +44,9 @@ def _expected(method, col):
     return float(np.mean(vals)), float(np.std(vals))
 
 
-def write_fixture(root: Path) -> Path:
-    """RESULTS/<dataset>/<method>/{summary.json, <scene>.json, reconstructions/} and _scenes/ images."""
+def write_fixture(root: Path, split: str = "test", alignment: str = "none", methods: tuple[str, ...] | None = None,
+                  git: str = "abc123") -> Path:
+    """RESULTS/<dataset>/<split>/<label>/{summary.json, <scene>.json, reconstructions/} and _scenes/ images."""
     ds = root / "fix"
     rng = np.random.default_rng(0)
     base = rng.uniform(0, 1, (32, 64)).astype(np.float32)
@@ -53,7 +54,9 @@ def write_fixture(root: Path) -> Path:
         write_png(ds / "_scenes" / sid / "gt.png", base)
         write_png(ds / "_scenes" / sid / "events.png", (base > 0.7).astype(np.float32))
     for name, (gt_poses, scenes) in METHODS.items():
-        mdir = ds / name
+        if methods is not None and name not in methods:
+            continue
+        mdir = ds / split / name
         per_scene, failures = {}, []
         for k, (sid, (status, up, down, rf, e2e, mem)) in enumerate(scenes.items()):
             rec: dict = {"status": status, "metrics": {}, "timings": {}, "peak_memory_mb": mem}
@@ -72,12 +75,12 @@ def write_fixture(root: Path) -> Path:
             mdir.mkdir(parents=True, exist_ok=True)
             (mdir / f"{sid}.json").write_text(json.dumps({"schema_version": 1, "kind": "panoscan.result",
                                                           "scene_id": sid, **rec, "error": err}))
-        summary = {"schema_version": 1, "kind": "panoscan.summary", "dataset": "fix", "split": "test",
-                   "label": name, "alignment": "none",
+        summary = {"schema_version": 2, "kind": "panoscan.summary", "dataset": "fix", "split": split,
+                   "label": name, "alignment": alignment,
                    "method": {"name": name, "version": "1", "config": {}, "uses_gt_poses": gt_poses,
                               "requires": []},
                    "metric_specs": SPECS, "scenes": SCENES, "per_scene": per_scene, "failures": failures,
-                   "provenance": {"git_hash": "abc123", "panoscan_version": "0.1.0", "created": "2026-01-01",
+                   "provenance": {"git_hash": git, "panoscan_version": "0.1.0", "created": "2026-01-01",
                                   "machine": {"node": "test"}}}
         (mdir / "summary.json").write_text(json.dumps(summary))
     return root
@@ -175,16 +178,16 @@ def test_loading_errors(results, tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(PanoScanError, match="no summary.json"):
         load_runs([tmp_path / "empty"])
-    s = results / "fix" / "beta" / "summary.json"
+    s = results / "fix" / "test" / "beta" / "summary.json"
     data = json.loads(s.read_text())
     data["schema_version"] = 99
     s.write_text(json.dumps(data))
     with pytest.raises(PanoScanError, match="schema version 99"):
         load_runs([results])
     other = tmp_path / "copy"
-    shutil.copytree(results / "fix" / "alpha", other / "fix" / "alpha")
-    with pytest.raises(PanoScanError, match="two runs of 'alpha'"):
-        load_runs([results / "fix" / "alpha", other])
+    shutil.copytree(results / "fix" / "test" / "alpha", other / "fix" / "test" / "alpha")
+    with pytest.raises(PanoScanError, match="two runs of 'alpha' on 'fix', split 'test'"):
+        load_runs([results / "fix" / "test" / "alpha", other])
 
 
 def test_cli_leaderboard(results, tmp_path, capsys):
@@ -232,7 +235,7 @@ def test_html_page_in_headless_chromium(results, tmp_path):
     # grid: 2 scenes x (GT, events, 3 methods; gamma_c has no s3) x (full + crop) data-URI images
     imgs = re.findall(r'<img[^>]+src="data:image/png;base64,[A-Za-z0-9+/=]+"', dom)
     assert len(imgs) == 2 * 2 * 5 - 2
-    assert "not available" in dom
+    assert "failed (ValueError)" in dom
     # a screenshot renders (non-blank)
     shot = tmp_path / "shot.png"
     proc = subprocess.run([_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile2'}",
@@ -265,3 +268,62 @@ def test_markdown_and_latex_for_no_runs():
     with pytest.raises(PanoScanError):
         render([], "md")
     assert to_markdown([]) == "\n"
+
+
+def test_splits_and_alignments_get_separate_tables(results):
+    write_fixture(results, split="val", methods=("alpha",), git="def456")
+    write_fixture(results, alignment="affine", methods=("beta",))
+    runs = load_runs([results])  # same label on another split or alignment is another run, not a clash
+    assert sorted(r.group for r in runs if r.label == "alpha") == [("fix", "test", "none"), ("fix", "val", "none")]
+    tables = build_tables(runs)
+    groups = [(t.split, t.alignment) for t in tables if t.key == "full_reference"]
+    assert groups == [("test", "affine"), ("test", "none"), ("val", "none")]
+    for t in tables:  # no table mixes groups
+        labels = {r[0].text for r in t.rows}
+        expect = {r.label for r in runs if r.group == (t.dataset, t.split, t.alignment)}
+        assert labels == expect
+    md = to_markdown(tables)
+    assert "### fix, split val, alignment none: Full-reference metrics" in md
+    assert "### fix, split test, alignment affine: Full-reference metrics" in md
+    from leaderboard.tables import metric_table
+
+    with pytest.raises(PanoScanError, match="cannot share a table"):
+        metric_table(runs, "full_reference")
+    rows = list(csv.DictReader(io.StringIO(per_scene_csv(runs))))
+    assert {(r["split"], r["alignment"]) for r in rows if r["method"] == "alpha"} == {("test", "none"), ("val", "none")}
+    page = render_html(runs)
+    assert "<h2>fix: split val, alignment none</h2>" in page and 'id="grid-fix-test-affine"' in page
+
+
+def test_markdown_and_latex_carry_provenance(results):
+    write_fixture(results, split="val", methods=("alpha",), git="def456")
+    tables = build_tables(load_runs([results]))
+    md = to_markdown(tables)
+    assert md.startswith("<!-- PanoScan leaderboard, rendered ")
+    line = "- provenance: dataset fix, split test, alignment none; panoscan 0.1.0, git abc123; runs of 2026-01-01"
+    assert md.count(line) == 3  # the full-reference, reference-free and timing tables of the test split
+    assert "- provenance: dataset fix, split val, alignment none; panoscan 0.1.0, git def456" in md
+    tex = to_latex(tables)
+    assert "% provenance: dataset fix, split val, alignment none; panoscan 0.1.0, git def456" in tex
+    assert r"provenance: dataset fix, split test, alignment none; panoscan 0.1.0, git abc123" in tex  # footnote
+    assert r"\caption{fix, split val, alignment none: Full-reference metrics" in tex
+    assert r"\label{tab:fix-val-none-full-reference}" in tex
+
+
+def test_html_grid_shows_only_reconstructed_scenes(results):
+    gdir = results / "fix" / "test" / "gamma_c"
+    write_png(gdir / "reconstructions" / "s3.png", np.zeros((32, 64), np.float32))  # stale: s3 failed
+    s = json.loads((gdir / "summary.json").read_text())
+    del s["per_scene"]["s2"]  # s2 not in this run, though its image lies in the folder
+    s["scenes"] = ["s1", "s3"]
+    (gdir / "summary.json").write_text(json.dumps(s))
+    runs = load_runs([results])
+    gamma = next(r for r in runs if r.label == "gamma_c")
+    assert gamma.image("s1") is not None and gamma.image("s2") is None and gamma.image("s3") is None
+    assert (gdir / "reconstructions" / "s2.png").is_file() and gamma.status("s2") == "missing"
+    page = render_html(runs, scenes=["s1", "s2", "s3"])
+    cells = re.findall(r'<td class="method missing" data-status="(\w+)"><div class="ph">([^<]*)</div>', page)
+    assert sorted(cells) == [("error", "failed (ValueError)"), ("missing", "not in this run"),
+                             ("timeout", "timed out (Timeout)")]
+    grid = page.split('id="grid-fix-test-none"', 1)[1]
+    assert grid.count('alt="gamma_c') == 1 and grid.count('alt="crop of gamma_c') == 1  # s1 only
