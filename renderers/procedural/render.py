@@ -1,5 +1,9 @@
-"""Translate a :class:`~renderers.procedural.geometry.World` into a Mitsuba scene and path-trace it.
+"""Translate a :class:`~renderers.procedural.geometry.World` into a Mitsuba scene and render it.
 
+The scene holds the meshes and the sky baked into an ``envmap``; the sun is analytic and everything is
+rendered by the split integrator of :mod:`renderers.procedural.lighting` (emission + sun exact at full
+resolution; the rest of the light at a reduced resolution, filtered by :mod:`renderers.procedural.denoise`
+and upsampled). The sampler is ``multijitter`` (stratified: +3 dB over ``independent`` at 16 spp, same cost).
 Mitsuba is imported lazily. The variant is set once per call (``llvm_ad_rgb`` preferred; ``scalar_rgb``
 with a warning when LLVM is unavailable). Rendering is split into passes of at most
 ``max_samples_per_pass`` samples (memory), each with its own sampler seed; passes use a power-of-two
@@ -16,12 +20,11 @@ import numpy as np
 
 from panoscan.errors import MissingDependencyError, PanoScanError
 from renderers.procedural.geometry import Material, World
+from renderers.procedural.lighting import CHANNELS, SunSky, bake_sunsky, register_split_integrator
 from renderers.procedural.sensor import register_spherical_sensor
 
 __all__ = ["import_mitsuba", "build_scene", "render_world"]
 
-#: Sunsky's local frame has +z up, ours -y up: this rotation maps local (x, y, z) to world (x, -z, y).
-_SKY_TO_WORLD = [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 
 
 def import_mitsuba(variant: str = "llvm_ad_rgb", fallback: str = "scalar_rgb") -> tuple[Any, str]:
@@ -105,25 +108,18 @@ def _mesh(mi: Any, name: str, world: World, mat: Material) -> Any | None:
     return mesh
 
 
-def build_scene(mi: Any, world: World, *, height: int, max_depth: int) -> Any:
-    """The Mitsuba scene of a world with the equirectangular sensor at the origin (H x 2H film)."""
-    sensor = register_spherical_sensor(mi)
-    desc: dict[str, Any] = {
-        "type": "scene",
-        "integrator": {"type": "path", "max_depth": int(max_depth), "rr_depth": max(3, int(max_depth) - 1)},
-        "sensor": {"type": sensor,
-                   "film": {"type": "hdrfilm", "width": 2 * int(height), "height": int(height),
-                            "rfilter": {"type": "box"}, "pixel_format": "rgb", "sample_border": False},
-                   "sampler": {"type": "independent", "sample_count": 1}},
-    }
-    if world.sky:
-        sun = world.sun_direction()
-        desc["sky"] = {"type": "sunsky", "sun_direction": [float(c) for c in sun],
-                       "turbidity": float(world.sky["turbidity"]),
-                       "albedo": float(world.sky.get("ground_albedo", 0.3)),
-                       "sun_scale": float(world.sky.get("sun_scale", 1.0)),
-                       "sky_scale": float(world.sky.get("sky_scale", 1.0)),
-                       "to_world": mi.ScalarTransform4f(_SKY_TO_WORLD)}
+def build_scene(mi: Any, world: World, *, height: int, sky: SunSky | None = None) -> Any:
+    """The Mitsuba scene of a world: its meshes, the baked sky ``envmap`` and the equirectangular sensor (H x 2H).
+
+    The sun is not a Mitsuba emitter: the split integrator lights it analytically (see
+    :mod:`renderers.procedural.lighting`).
+    """
+    desc: dict[str, Any] = {"type": "scene", "sensor": _sensor(mi, height)}
+    if sky is not None:
+        # with lamps in the scene (interiors), most sky samples would hit walls: sample the lamps more
+        lamps = any(m.kind == "emitter" for m in world.materials.values())
+        desc["sky"] = {"type": "envmap", "bitmap": mi.Bitmap(sky.envmap),
+                       "sampling_weight": SKY_SAMPLING_WEIGHT_WITH_LAMPS if lamps else 1.0}
     for name, mat in world.materials.items():
         mesh = _mesh(mi, name, world, mat)
         if mesh is not None:
@@ -131,43 +127,214 @@ def build_scene(mi: Any, world: World, *, height: int, max_depth: int) -> Any:
     return mi.load_dict(desc)
 
 
+def _sensor(mi: Any, height: int) -> dict:
+    return {"type": register_spherical_sensor(mi),
+            "film": {"type": "hdrfilm", "width": 2 * int(height), "height": int(height),
+                     "rfilter": {"type": "box"}, "pixel_format": "rgb", "sample_border": False},
+            "sampler": {"type": "multijitter", "sample_count": 1}}
+
+
+def _integrator(mi: Any, sky: SunSky | None, *, rest: bool, max_depth: int) -> Any:
+    props: dict[str, Any] = {"type": register_split_integrator(mi), "rest": bool(rest), "max_depth": int(max_depth)}
+    if sky is not None:
+        for k, c in enumerate("xyz"):
+            props[f"sun_{c}"] = float(sky.sun_direction[k])
+        for k, c in enumerate("rgb"):
+            props[f"sun_e{c}"] = float(sky.sun_irradiance[k])
+            props[f"sun_l{c}"] = float(sky.sun_radiance[k])
+        props["sun_cos"] = float(sky.cos_aperture)
+    return mi.load_dict(props)
+
+
+def _passes(spp: int, pixels: int, max_samples_per_pass: int) -> list[int]:
+    """Power-of-two sample counts (at most 16) summing to ``spp``, each pass within the sample budget."""
+    # at most 16 a pass: the multijitter sampler stratifies 1, 2, 4, 8, 16 samples exactly (32 -> 5 x 7)
+    per_pass = max(1, min(spp, 16, max_samples_per_pass // max(pixels, 1)))
+    per_pass = 1 << int(math.floor(math.log2(per_pass)))
+    out, left = [], spp
+    while left > 0:
+        k = min(per_pass, 1 << int(math.floor(math.log2(left))))
+        out.append(k)
+        left -= k
+    return out
+
+
+def _render(mi: Any, scene: Any, sensor: Any, integrator: Any, spp: int, seed: int, max_samples_per_pass: int,
+            tick: Any) -> np.ndarray:
+    """Average of ``spp`` samples per pixel (float32 ``H x W x C``), in bitwise-reproducible passes."""
+    film = sensor.film().size()
+    passes = _passes(spp, int(film[0]) * int(film[1]), max_samples_per_pass)
+    acc: np.ndarray | None = None
+    for i, k in enumerate(passes):
+        pass_seed = int(np.random.SeedSequence([seed & 0xFFFFFFFF, i]).generate_state(1)[0])
+        img = np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=k, seed=pass_seed),
+                       dtype=np.float32, copy=True)  # own the memory: Mitsuba's tensor is freed here
+        if len(passes) > 1:
+            img *= np.float32(k / spp)
+        if acc is None:
+            acc = img
+        else:
+            acc += img
+        del img
+        tick()
+    if acc is None:
+        raise PanoScanError("render_world: no render pass ran")
+    return _sanitize(acc)
+
+
+def _sanitize(x: np.ndarray) -> np.ndarray:
+    """Zero NaN/Inf in place (rare Mitsuba outliers); cheaper than ``np.nan_to_num`` on large images."""
+    bad = ~np.isfinite(x)
+    if bad.any():
+        x[bad] = 0.0
+    return x
+
+
+#: Emitter-sampling weight of the sky (lamps: 1) in worlds that have lamps.
+SKY_SAMPLING_WEIGHT_WITH_LAMPS = 0.3
+#: Albedo floor (per channel) when dividing the light by the albedo (black materials, metals).
+ALBEDO_FLOOR = 0.02
+
+
+def _split(img: np.ndarray, rest: bool) -> dict[str, np.ndarray]:
+    out = {"rgb": img[..., :3]}
+    k = 3
+    for name, width in CHANNELS:
+        if name == "rest" and not rest:
+            continue
+        out[name] = img[..., k:k + width]
+        k += width
+    hit = out.pop("hit")
+    out["valid"] = hit[..., 0] > 0
+    cov = np.maximum(hit, np.float32(1e-6))
+    # guides per hit (antialiased pixels at silhouettes mix hits and sky)
+    out["position"] = out["position"] / cov
+    out["guide_albedo"] = out["albedo"] / cov
+    n = out["normal"]
+    out["normal"] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), np.float32(1e-6))
+    return out
+
+
 def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: int,
                  variant: str = "llvm_ad_rgb", fallback: str = "scalar_rgb", max_samples_per_pass: int = 1 << 24,
-                 progress: Any = None) -> tuple[np.ndarray, str]:
-    """Path-trace a world into an ``H x 2H x 3`` float32 linear RGB panorama; returns (rgb, variant used).
+                 progress: Any = None, lighting_scale: int = 1, lighting_spp: int | None = None,
+                 denoise: bool = True, sky_height: int = 256, timings: dict | None = None) -> tuple[np.ndarray, str]:
+    """Render a world into an ``H x 2H x 3`` float32 linear RGB panorama; returns (rgb, variant used).
+
+    The light seen directly and the sun's direct light are rendered at ``height`` with ``spp`` samples;
+    the rest (sky, lamps, one bounce) at ``height / lighting_scale`` with ``lighting_spp`` samples in two
+    independent halves, divided by the albedo, filtered (:func:`renderers.procedural.denoise.atrous`,
+    noise from the halves' difference), upsampled to ``height`` and multiplied by the full-resolution
+    albedo. With ``lighting_scale = 1`` one render gives everything.
 
     Args:
         world: the scene description.
         height: panorama rows H (the film is 2H wide).
-        spp: samples per pixel (split into power-of-two passes).
-        max_depth: path depth (2 = direct light only).
-        seed: sampler seed (uint32 range); pass k uses a seed derived from (seed, k).
+        spp: samples per pixel of the full-resolution render.
+        max_depth: 1 = emitters seen directly, 2 = direct light, 3 = plus one indirect bounce (larger = 3).
+        seed: sampler seed (uint32 range); each render pass uses a seed derived from it.
         variant: Mitsuba variant to use; ``fallback`` (with a warning) when it cannot be set.
         fallback: see ``variant``.
         max_samples_per_pass: bound on H*W*spp_pass per ``mi.render`` call (memory).
         progress: optional callable ``(done_passes, total_passes)``.
+        lighting_scale: integer reduction of the resolution of the noisy light (1, 2, 4, ...).
+        lighting_spp: samples per pixel of that render (default ``spp``); >= 2 to denoise.
+        denoise: filter the noisy light (else it is averaged as rendered).
+        sky_height: rows of the baked sky envmap.
+        timings: optional dict that receives the seconds of each stage.
     """
-    if height < 2 or spp < 1 or max_depth < 1:
-        raise PanoScanError(f"render_world: need height >= 2, spp >= 1, max_depth >= 1; got height={height}, "
-                            f"spp={spp}, max_depth={max_depth}")
+    import time
+
+    lspp = int(spp if lighting_spp is None else lighting_spp)
+    if height < 2 or spp < 1 or max_depth < 1 or lspp < 1 or lighting_scale < 1:
+        raise PanoScanError(f"render_world: need height >= 2, spp >= 1, max_depth >= 1, lighting_spp >= 1, "
+                            f"lighting_scale >= 1; got height={height}, spp={spp}, max_depth={max_depth}, "
+                            f"lighting_spp={lspp}, lighting_scale={lighting_scale}")
+    if height % lighting_scale or (height // lighting_scale) < 2:
+        raise PanoScanError(f"render_world: height {height} must be a multiple of lighting_scale "
+                            f"{lighting_scale} with at least 2 rows left")
+    t: dict = timings if timings is not None else {}
+    t0 = time.perf_counter()
     mi, used = import_mitsuba(variant, fallback)
-    scene = build_scene(mi, world, height=height, max_depth=max_depth)
-    pixels = 2 * height * height
-    per_pass = max(1, min(spp, max_samples_per_pass // pixels))
-    per_pass = 1 << int(math.floor(math.log2(per_pass)))
-    passes = []
-    left = spp
-    while left > 0:
-        k = min(per_pass, 1 << int(math.floor(math.log2(left))))
-        passes.append(k)
-        left -= k
-    acc = np.zeros((height, 2 * height, 3), np.float64)
-    for i, k in enumerate(passes):
-        pass_seed = int(np.random.SeedSequence([seed & 0xFFFFFFFF, i]).generate_state(1)[0])
-        img = np.asarray(mi.render(scene, spp=k, seed=pass_seed), dtype=np.float64)[..., :3]
-        acc += img * k
+    sky = bake_sunsky(mi, world.sky, world.sun_direction(), sky_height) if world.sky else None
+    scene = build_scene(mi, world, height=height, sky=sky)
+    t["scene"] = time.perf_counter() - t0
+    need_rest = max_depth >= 2
+    halves = need_rest and denoise and lspp >= 2
+    lo_h = height // lighting_scale
+    n_lo = (2 if halves else 1) * len(_passes(lspp // 2 if halves else lspp, 2 * lo_h * lo_h, max_samples_per_pass))
+    n_hi = len(_passes(spp, 2 * height * height, max_samples_per_pass)) if lighting_scale > 1 or not need_rest else 0
+    total, done = n_lo * need_rest + n_hi, [0]
+
+    def tick() -> None:
+        done[0] += 1
         if progress is not None:
-            progress(i + 1, len(passes))
-    rgb = acc / spp
-    rgb = np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
-    return np.maximum(rgb, 0.0).astype(np.float32), used
+            progress(done[0], total)
+
+    t0 = time.perf_counter()
+    if not need_rest:
+        hi = _split(_render(mi, scene, scene.sensors()[0], _integrator(mi, sky, rest=False, max_depth=max_depth),
+                            spp, seed, max_samples_per_pass, tick), rest=False)
+        t["render"] = time.perf_counter() - t0
+        return _finish(hi["rgb"]), used
+    integ = _integrator(mi, sky, rest=True, max_depth=max_depth)
+    sensor_lo = scene.sensors()[0] if lighting_scale == 1 else mi.load_dict(_sensor(mi, lo_h))
+    if halves:
+        a = _split(_render(mi, scene, sensor_lo, integ, lspp // 2, seed ^ 0x5A5A5A5A, max_samples_per_pass, tick),
+                   rest=True)
+        b = _split(_render(mi, scene, sensor_lo, integ, lspp - lspp // 2, seed ^ 0x3C3C3C3C,
+                           max_samples_per_pass, tick), rest=True)
+        wa = np.float32((lspp // 2) / lspp)
+        lo = {k: (a[k] * wa + b[k] * (1 - wa) if k != "valid" else a[k] | b[k]) for k in a}
+    else:
+        a = b = None
+        lo = _split(_render(mi, scene, sensor_lo, integ, lspp, seed ^ 0x5A5A5A5A, max_samples_per_pass, tick),
+                    rest=True)
+    t["render_light"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if lighting_scale > 1:
+        hi = _split(_render(mi, scene, scene.sensors()[0], _integrator(mi, sky, rest=False, max_depth=max_depth),
+                            spp, seed, max_samples_per_pass, tick), rest=False)
+    else:
+        hi = lo
+    t["render_full"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if not denoise:
+        if lighting_scale == 1:
+            return _finish(lo["rgb"] + lo["rest"]), used
+        irr = lo["rest"] / np.maximum(lo["albedo"], ALBEDO_FLOOR)
+    else:
+        from renderers.procedural.denoise import atrous, luminance_variance
+
+        def demod(x: dict) -> np.ndarray:
+            return x["rest"] / np.maximum(x["albedo"], ALBEDO_FLOOR)
+
+        if a is not None and b is not None:
+            ia, ib = demod(a), demod(b)
+            irr = ia * wa + ib * (1 - wa)
+            var = luminance_variance(ia, ib, lo["valid"])
+            del ia, ib
+        else:
+            irr = demod(lo)
+            var = np.full(irr.shape[:2], np.float32(np.mean(irr) ** 2 + 1e-6))
+        irr = atrous(irr, var, lo["normal"], lo["position"], lo["guide_albedo"], lo["valid"])
+        del var
+    del a, b
+    if lighting_scale > 1:
+        from renderers.procedural.denoise import upsample
+
+        irr = upsample(irr, lo["normal"], lo["position"], lo["guide_albedo"], lo["valid"], hi["normal"],
+                       hi["position"], hi["guide_albedo"], hi["valid"])
+    lo = None
+    irr *= np.maximum(hi["albedo"], ALBEDO_FLOOR)
+    irr[~hi["valid"]] = 0.0
+    rgb = hi["rgb"]
+    rgb += irr
+    del irr
+    t["denoise"] = time.perf_counter() - t0
+    return _finish(rgb), used
+
+
+def _finish(rgb: np.ndarray) -> np.ndarray:
+    rgb = _sanitize(np.array(rgb, dtype=np.float32, copy=True))
+    return np.maximum(rgb, 0.0, out=rgb)

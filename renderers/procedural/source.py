@@ -9,16 +9,16 @@ pixels (checked in the tests for ``llvm_ad_rgb``).
 Identity: ``id = "procedural-<family>-<first 8 hex of the world hash>"`` where the world hash is the
 sha256 of the canonical JSON (sorted keys, no spaces) of ``{"generator", "family", "index", "seed",
 "params"}``: the same world at any resolution has the same id. ``sha256`` hashes that plus the render
-settings (height, spp, max_depth, variant, texel density), so it identifies the pixels.
+settings (renderer version, height, spp, lighting spp and scale, max_depth, variant, texel density,
+denoise), so it identifies the pixels.
 
 ``y_white`` is the 99.5th percentile of the luminance (:data:`Y_WHITE_PERCENTILE`): the sun disc and
 specular glints (HDR, often 1e3-1e4 x the median) clip, the rest maps into [0, 1].
 
-Cost: H x 2H x spp samples. Measured on the shared 2-core machine (llvm_ad_rgb, other jobs running, a
-street world): 512 x 1024 at 16 spp 29-46 s, 1024 x 2048 at 16 spp 68 s, 2048 x 4096 at 4 spp 142 s,
-i.e. 0.2-0.5 M samples/s. The default (2048 rows, 8 spp) follows the issue (sensor views no blurrier
-than a 640 x 480, 70 degree sensor: 11 px/deg); 1024 rows (5.7 px/deg) suffice for DAVIS346/240-class
-sensors at a quarter of the cost, and ``height=512`` is the quick look.
+Rendering (see :class:`ProceduralConfig` for the split into a sharp full-resolution part and a filtered
+low-resolution indirect part, and the measured cost). The default (2048 rows) follows the issue (sensor
+views no blurrier than a 640 x 480, 70 degree sensor: 11 px/deg); 1024 rows (5.7 px/deg) suffice for
+DAVIS346/240-class sensors, and ``height=512`` is the quick look.
 """
 
 from __future__ import annotations
@@ -35,7 +35,8 @@ from panoscan.config import apply_overrides, to_dict
 from panoscan.errors import PanoScanError, unknown_name
 from renderers.panorama import Panorama
 
-__all__ = ["ProceduralConfig", "ProceduralSource", "FAMILIES", "GENERATOR_VERSION", "Y_WHITE_PERCENTILE",
+__all__ = ["ProceduralConfig", "ProceduralSource", "FAMILIES", "GENERATOR_VERSION", "RENDERER_VERSION",
+           "Y_WHITE_PERCENTILE",
            "make_world", "world_rng"]
 
 #: The world families and the module:function that builds each.
@@ -46,6 +47,8 @@ FAMILIES: dict[str, str] = {
 }
 #: Bumped when a change to the builders changes the worlds drawn for a seed (part of every hash).
 GENERATOR_VERSION = 1
+#: Bumped when the renderer changes the pixels of a world (part of ``sha256``, not of the world id).
+RENDERER_VERSION = 2
 #: Percentile of the luminance used as ``y_white``.
 Y_WHITE_PERCENTILE = 99.5
 #: ``len()`` of the source: the number of distinct indices (worlds are drawn per index, unbounded in practice).
@@ -56,44 +59,88 @@ NUM_WORLDS = 2 ** 31
 class ProceduralConfig:
     """Settings of the procedural source.
 
+    How a panorama is rendered (:func:`renderers.procedural.render.render_world`): the light seen directly
+    and the sun's direct light (sharp shadows, exact per sample) at ``height`` rows with ``spp`` samples
+    per pixel; the rest of the light (sky, lamps, one bounce: the noisy part) at ``lighting_height`` rows
+    with ``lighting_spp`` samples, divided by the albedo, filtered edge-aware and upsampled to ``height``
+    guided by full-resolution normals, positions and albedo, then multiplied by the full-resolution albedo
+    (textures keep their full detail). The sky is ``sunsky`` baked into an envmap, the sun an analytic
+    directional light with the sunsky sun's irradiance.
+
+    Measured with tests/perf/perf_procedural.py on the shared 2-core machine (load ~3, other jobs running),
+    world (0, 0) of each family, defaults: 2048 x 4096 in 29.7 / 23.7 / 21.2 s wall for street / park /
+    room (scene 0.4-1.8 s, indirect light 8-11 s, full-resolution render 9-13 s, filtering 3 s); the
+    previous 8-spp path tracer took ~118 s with speckled shadows. 512 x 1024: 9-13 s. PSNR of
+    display-referred values at 512 x 1024 against the mean of two 256-spp references of the same light
+    model, corrected for the references' own noise: 40.9 / 43.5 / 39.0 dB with the defaults (one
+    16-spp render there, filtered; unfiltered 16 spp: 26.6 / 34.4 / 23.6 dB; the previous path tracer
+    at 8 spp: 20.5 / 26.2 / 18.2 dB against its own reference); the 2048-row pipeline area-reduced to
+    512 rows (same textures): 43.4 / 48.2 / 40.5 dB. Light model vs the previous one (sunsky emitter,
+    path depth 4): 36.7 / 45.1 / 32.0 dB apart, 5 % darker in streets and rooms (no second bounce;
+    ``y_white`` absorbs it). The trade-off: indirect light (sky occlusion, bounce light, lamp shadows) is
+    only as sharp as ``lighting_height`` (512 rows = 2.8 px/deg, the GT resolution); 1024 rows would
+    cost about 4x that pass. Peak memory of a 2048-row render: 2.7 GB RSS (the 13-channel full-resolution
+    film; tiling it by rows would be needed for a 2 GiB worker).
+
     Attributes:
         height: panorama rows H (width 2H). 2048 gives sensor views no blurrier than a 640 x 480 sensor
             with a 70 degree lens; 512 is a quick look.
-        spp: samples per pixel (Monte Carlo noise falls as 1/sqrt(spp)); rendered in power-of-two passes.
-        max_depth: path depth (2 = direct light only; 4 = two indirect bounces, needed indoors).
+        spp: samples per pixel of the full-resolution render (antialiasing of edges and textures and of
+            the sun's shadows); at ``height <= lighting_height`` one render does everything with
+            ``max(spp, lighting_spp)``.
+        lighting_spp: samples per pixel of the indirect-light render (two independent halves: their
+            difference estimates the noise the filter adapts to).
+        lighting_height: rows of the indirect-light render (``height`` divided by a power of two, at least
+            this many rows).
+        max_depth: 1 = emitters seen directly, 2 = direct light only, 3 = plus one indirect bounce.
         families: relative weights of (street, park, room); a zero weight excludes the family.
         variant: Mitsuba variant; ``fallback_variant`` is used with a warning when it cannot be set.
         fallback_variant: see ``variant``.
         texel_density: texture texels per metre; 0 = automatic (H / 32, clamped to [4, 64]), so small test
             renders build small textures.
-        denoise: strength of an edge-preserving (bilateral, in log luminance) smoothing applied after
-            rendering; 0 disables it.
+        denoise: filter the indirect light (else it is only averaged: noisy at low ``lighting_spp``).
         max_samples_per_pass: bound on H * W * spp per Mitsuba call (memory; about 60 bytes a sample).
     """
 
     height: int = 2048
-    spp: int = 8
-    max_depth: int = 4
+    spp: int = 4
+    lighting_spp: int = 16
+    lighting_height: int = 512
+    max_depth: int = 3
     families: tuple[float, float, float] = (1.0, 1.0, 1.0)
     variant: str = "llvm_ad_rgb"
     fallback_variant: str = "scalar_rgb"
     texel_density: float = 0.0
-    denoise: float = 0.0
+    denoise: bool = True
     max_samples_per_pass: int = 1 << 24
 
     def __post_init__(self) -> None:
         if self.height < 4 or self.height % 2:
             raise PanoScanError(f"ProceduralConfig.height must be an even integer >= 4, got {self.height}")
-        if self.spp < 1:
-            raise PanoScanError(f"ProceduralConfig.spp must be >= 1, got {self.spp}")
+        if self.spp < 1 or self.lighting_spp < 1:
+            raise PanoScanError(f"ProceduralConfig.spp and lighting_spp must be >= 1, got {self.spp}, "
+                                f"{self.lighting_spp}")
+        if self.lighting_height < 2:
+            raise PanoScanError(f"ProceduralConfig.lighting_height must be >= 2, got {self.lighting_height}")
         if self.max_depth < 1:
             raise PanoScanError(f"ProceduralConfig.max_depth must be >= 1, got {self.max_depth}")
         if len(self.families) != len(FAMILIES) or any(x < 0 for x in self.families) or not sum(self.families):
             raise PanoScanError(f"ProceduralConfig.families must be {len(FAMILIES)} non-negative weights for "
                                 f"{', '.join(FAMILIES)} with a positive sum, got {self.families}")
-        if self.texel_density < 0 or self.denoise < 0:
-            raise PanoScanError("ProceduralConfig.texel_density and denoise must be >= 0, got "
-                                f"{self.texel_density}, {self.denoise}")
+        if self.texel_density < 0:
+            raise PanoScanError(f"ProceduralConfig.texel_density must be >= 0, got {self.texel_density}")
+
+    @property
+    def lighting_scale(self) -> int:
+        """Integer reduction of the indirect-light render.
+
+        The largest power of two dividing ``height`` that leaves at least ``lighting_height`` rows (1 when
+        ``height <= lighting_height``).
+        """
+        k = 1
+        while self.height % (2 * k) == 0 and self.height // (2 * k) >= self.lighting_height:
+            k *= 2
+        return k
 
     @property
     def px_per_m(self) -> float:
@@ -160,19 +207,6 @@ def make_world(index: int, seed: int, config: ProceduralConfig, family: str | No
     return world
 
 
-def _denoise(rgb: np.ndarray, strength: float) -> np.ndarray:
-    """Edge-preserving smoothing of the chroma-preserving log luminance (cv2 bilateral filter)."""
-    import cv2
-
-    from renderers.color import rgb_to_luminance
-
-    y = rgb_to_luminance(rgb)
-    logy = np.log(np.maximum(y, 1e-6)).astype(np.float32)
-    sm = cv2.bilateralFilter(logy, d=5, sigmaColor=0.25 * strength, sigmaSpace=1.0 + strength)
-    gain = np.exp(sm - logy)[..., None]
-    return (rgb * gain).astype(np.float32)
-
-
 class ProceduralSource:
     """Seeded procedural 3-D worlds (street, park, room) rendered by Mitsuba into equirectangular panoramas.
 
@@ -190,6 +224,8 @@ class ProceduralSource:
             raise PanoScanError(f"ProceduralSource: config must be a ProceduralConfig, got {type(cfg).__name__}")
         self.config = apply_overrides(cfg, overrides) if overrides else cfg
         self.last_variant: str | None = None
+        #: seconds per stage of the last :meth:`panorama` (scene, render_light, render_full, denoise).
+        self.last_timings: dict[str, float] = {}
 
     def __len__(self) -> int:
         """Distinct indices (:data:`NUM_WORLDS`); each index draws a fresh world, so it is effectively unbounded."""
@@ -209,15 +245,18 @@ class ProceduralSource:
         ident = {"generator": GENERATOR_VERSION, "family": world.family, "index": int(index), "seed": int(seed),
                  "params": world.params}
         world_hash = hashlib.sha256(_canonical(ident).encode()).hexdigest()
-        render_cfg = {"height": cfg.height, "spp": cfg.spp, "max_depth": cfg.max_depth,
-                      "px_per_m": cfg.px_per_m, "denoise": cfg.denoise}
-        rgb, used = render_world(world, height=cfg.height, spp=cfg.spp, max_depth=cfg.max_depth,
-                                 seed=int(world.params["render_seed"]),
-                                 variant=cfg.variant, fallback=cfg.fallback_variant,
-                                 max_samples_per_pass=cfg.max_samples_per_pass, progress=progress)
+        scale = cfg.lighting_scale
+        spp = cfg.spp if scale > 1 else max(cfg.spp, cfg.lighting_spp)
+        render_cfg = {"renderer": RENDERER_VERSION, "height": cfg.height, "spp": spp,
+                      "lighting_spp": cfg.lighting_spp, "lighting_scale": scale, "max_depth": cfg.max_depth,
+                      "px_per_m": cfg.px_per_m, "denoise": bool(cfg.denoise)}
+        self.last_timings = {}
+        rgb, used = render_world(world, height=cfg.height, spp=spp, max_depth=cfg.max_depth,
+                                 seed=int(world.params["render_seed"]), variant=cfg.variant,
+                                 fallback=cfg.fallback_variant, max_samples_per_pass=cfg.max_samples_per_pass,
+                                 progress=progress, lighting_scale=scale, lighting_spp=spp if scale == 1 else
+                                 cfg.lighting_spp, denoise=bool(cfg.denoise), timings=self.last_timings)
         self.last_variant = used
-        if cfg.denoise > 0:
-            rgb = _denoise(rgb, cfg.denoise)
         lum = np.maximum(rgb_to_luminance(rgb), 0.0).astype(np.float32)
         sha = hashlib.sha256(_canonical({**ident, "render": {**render_cfg, "variant": used}}).encode()).hexdigest()
         y_white = float(np.percentile(lum, Y_WHITE_PERCENTILE))

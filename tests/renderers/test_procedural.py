@@ -167,3 +167,122 @@ def test_make_grid_layout() -> None:
     assert sheet.dtype == np.uint8 and sheet.shape == (2 * 10 + 3 * 2, 3 * 20 + 4 * 2, 3)
     with pytest.raises(PanoScanError):
         make_grid(imgs, ["a"], cols=2)
+
+
+def test_baked_sky_matches_sunsky_and_sun_is_analytic() -> None:
+    from renderers.procedural.lighting import SKY_TO_WORLD, _eval_emitter, bake_sunsky
+    from renderers.procedural.render import import_mitsuba
+
+    m, _ = import_mitsuba()
+    w = ProceduralSource(height=64).world(0, 11, family="street")
+    sky = bake_sunsky(m, w.sky, w.sun_direction(), height=128)
+    assert sky.envmap.shape == (128, 256, 3) and np.isfinite(sky.envmap).all()
+    env = m.load_dict({"type": "envmap", "bitmap": m.Bitmap(sky.envmap)})
+    ref = m.load_dict({"type": "sunsky", "sun_direction": list(sky.sun_direction), "turbidity": w.sky["turbidity"],
+                       "albedo": w.sky["ground_albedo"], "sun_scale": 0.0,
+                       "to_world": m.ScalarTransform4f(SKY_TO_WORLD)})
+    d = np.random.default_rng(0).normal(size=(200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d[d[:, 1] < -0.2]  # above the horizon (world y is down)
+    a, b = _eval_emitter(m, env, d), _eval_emitter(m, ref, d)
+    assert b.min() > 0 and np.abs(a - b).max() < 0.05 * b.max()
+    # the sun: towards the world's sun, white-ish and much stronger than the sky; the disc radiance is
+    # the irradiance over the disc's solid angle
+    np.testing.assert_allclose(sky.sun_direction, w.sun_direction() / np.linalg.norm(w.sun_direction()), atol=1e-9)
+    e, L = np.array(sky.sun_irradiance), np.array(sky.sun_radiance)
+    assert e.min() > 0 and e.sum() > 3 * np.pi * sky.envmap.mean(axis=(0, 1)).sum()
+    omega = 2 * np.pi * (1 - sky.cos_aperture)
+    np.testing.assert_allclose(L * omega, e, rtol=1e-6)
+
+
+def _two_planes(h: int, w: int) -> dict:
+    """Guides of a wall (left half, normal +x) and a floor (right half, normal +y) at distance ~5."""
+    n = np.zeros((h, w, 3), np.float32)
+    n[:, : w // 2, 0] = 1.0
+    n[:, w // 2:, 1] = 1.0
+    p = np.zeros((h, w, 3), np.float32)
+    p[:, : w // 2, 0] = 5.0
+    p[:, w // 2:, 1] = 5.0
+    return {"normal": n, "position": p, "albedo": np.full((h, w, 3), 0.5, np.float32),
+            "valid": np.ones((h, w), bool)}
+
+
+def test_atrous_removes_noise_but_keeps_geometric_edges() -> None:
+    from renderers.procedural.denoise import atrous, luminance_variance
+
+    h, w = 48, 96
+    g = _two_planes(h, w)
+    truth = np.zeros((h, w, 3), np.float32)
+    truth[:, : w // 2] = 1.0
+    truth[:, w // 2:] = 0.2
+    rng = np.random.default_rng(3)
+    a = truth * rng.gamma(2.0, 0.5, (h, w, 1)).astype(np.float32)  # two noisy half estimates, mean = truth
+    b = truth * rng.gamma(2.0, 0.5, (h, w, 1)).astype(np.float32)
+    noisy = 0.5 * (a + b)
+    var = luminance_variance(a, b, g["valid"])
+    out = atrous(noisy, var, g["normal"], g["position"], g["albedo"], g["valid"])
+    assert np.mean((out - truth) ** 2) < 0.05 * np.mean((noisy - truth) ** 2)
+    # nothing leaks across the wall/floor edge
+    np.testing.assert_allclose(out[:, w // 2 - 1].mean(), 1.0, rtol=0.15)
+    np.testing.assert_allclose(out[:, w // 2].mean(), 0.2, rtol=0.15)
+    assert np.array_equal(noisy, 0.5 * (a + b))  # inputs untouched
+
+
+def test_upsample_follows_the_full_resolution_guides() -> None:
+    from renderers.procedural.denoise import upsample
+
+    lo_g, hi_g = _two_planes(16, 32), _two_planes(64, 128)
+    lo = np.zeros((16, 32, 3), np.float32)
+    lo[:, :16] = 1.0
+    lo[:, 16:] = 0.2
+    up = upsample(lo, lo_g["normal"], lo_g["position"], lo_g["albedo"], lo_g["valid"], hi_g["normal"],
+                  hi_g["position"], hi_g["albedo"], hi_g["valid"])
+    assert up.shape == (64, 128, 3)
+    # bilinear interpolation would blend at the edge; the guided upsampling keeps both sides exact
+    np.testing.assert_allclose(up[:, :64], 1.0, atol=1e-5)
+    np.testing.assert_allclose(up[:, 64:], 0.2, atol=1e-5)
+
+
+def test_filtered_render_is_closer_to_the_reference_than_the_raw_one() -> None:
+    from renderers.procedural.render import render_world
+
+    w = ProceduralSource(height=64).world(0, 11, family="street")
+    kw = {"height": 64, "max_depth": 3}
+    ref = render_world(w, spp=128, seed=1, lighting_scale=1, denoise=False, **kw)[0]
+    raw = render_world(w, spp=4, seed=2, lighting_scale=1, denoise=False, **kw)[0]
+    t: dict = {}
+    ours = render_world(w, spp=4, lighting_spp=4, seed=2, lighting_scale=2, timings=t, **kw)[0]
+    assert ours.shape == ref.shape and set(t) >= {"scene", "render_light", "render_full", "denoise"}
+
+    def err(x: np.ndarray) -> float:
+        return float(np.mean((np.sqrt(np.clip(x, 0, 1)) - np.sqrt(np.clip(ref, 0, 1))) ** 2))
+
+    assert err(ours) < 0.5 * err(raw), (err(ours), err(raw))
+
+
+def test_lighting_scale_of_config() -> None:
+    assert ProceduralConfig(height=2048).lighting_scale == 4
+    assert ProceduralConfig(height=1024).lighting_scale == 2
+    assert ProceduralConfig(height=512).lighting_scale == 1
+    assert ProceduralConfig(height=96, lighting_height=16).lighting_scale == 4  # 96 = 32 * 3: 4 divides it
+    assert ProceduralConfig(height=66, lighting_height=16).lighting_scale == 2
+    with pytest.raises(PanoScanError, match="lighting_height"):
+        ProceduralConfig(lighting_height=0)
+
+
+def test_identical_pixels_across_processes() -> None:
+    import hashlib
+    import subprocess
+    import sys
+
+    code = ("import hashlib; from renderers.procedural import ProceduralSource; "
+            "p = ProceduralSource(height=32, lighting_height=16, lighting_spp=4).panorama(1, 3, family='street'); "
+            "print(hashlib.sha256(p.rgb.tobytes()).hexdigest())")
+    here = ProceduralSource(height=32, lighting_height=16, lighting_spp=4).panorama(1, 3, family="street")
+    assert ProceduralConfig(height=32, lighting_height=16).lighting_scale == 2  # the filtered, upsampled path
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300,
+                         cwd=root)
+    assert out.stdout.strip().splitlines()[-1] == hashlib.sha256(here.rgb.tobytes()).hexdigest()
