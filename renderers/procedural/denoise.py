@@ -22,6 +22,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from panoscan.errors import PanoScanError
+
 __all__ = ["atrous", "upsample", "luminance_variance"]
 
 _KERNEL = np.array([1.0 / 16, 1.0 / 4, 3.0 / 8, 1.0 / 4, 1.0 / 16], np.float32)
@@ -123,13 +125,13 @@ def _box_var(var: np.ndarray, valid: np.ndarray, r: int) -> np.ndarray:
 @numba.njit(parallel=True, cache=True, error_model="numpy")
 def _upsample(lo: np.ndarray, lo_n: np.ndarray, lo_p: np.ndarray, lo_a: np.ndarray, lo_valid: np.ndarray,
               hi_n: np.ndarray, hi_p: np.ndarray, hi_a: np.ndarray, hi_valid: np.ndarray, log2_sigma_n: int,
-              sigma_p: float, sigma_a: float, pix_lo: float) -> np.ndarray:
+              sigma_p: float, sigma_a: float, pix_lo: float, row0: int, full_h: int) -> np.ndarray:
     hh, wh = hi_valid.shape
     hl, wl = lo_valid.shape
-    f = hl / hh
+    f = hl / full_h
     out = np.zeros((hh, wh, 3), np.float32)
     for i in numba.prange(hh):
-        y = (i + 0.5) * f - 0.5
+        y = (row0 + i + 0.5) * f - 0.5
         i0 = int(np.floor(y))
         fy = y - i0
         for j in range(wh):
@@ -240,11 +242,19 @@ def atrous(irr: np.ndarray, var: np.ndarray, normal: np.ndarray, position: np.nd
 def upsample(lo: np.ndarray, lo_normal: np.ndarray, lo_position: np.ndarray, lo_albedo: np.ndarray,
              lo_valid: np.ndarray, hi_normal: np.ndarray, hi_position: np.ndarray, hi_albedo: np.ndarray,
              hi_valid: np.ndarray, *, sigma_normal: float = 32.0, sigma_plane: float = 1.5,
-             sigma_albedo: float = 0.1) -> np.ndarray:
-    """Joint bilateral upsampling of ``lo`` (``h x w x 3``) to the grid of the ``hi_*`` guides (an integer factor)."""
+             sigma_albedo: float = 0.1, row0: int = 0, full_height: int | None = None) -> np.ndarray:
+    """Joint bilateral upsampling of ``lo`` (``h x w x 3``) to the grid of the ``hi_*`` guides (an integer factor).
+
+    The ``hi_*`` guides may be a row band: rows ``row0 ..`` of a ``full_height``-row panorama (default: the
+    guides' own rows); each output pixel depends only on its own guides, so bands give the full result's rows.
+    """
+    full_h = int(hi_valid.shape[0] if full_height is None else full_height)
+    if row0 < 0 or row0 + hi_valid.shape[0] > full_h:
+        raise PanoScanError(f"upsample: rows {row0}..{row0 + hi_valid.shape[0]} outside the {full_h}-row panorama")
     c = np.ascontiguousarray
     f32 = np.float32
     return _upsample(c(lo, dtype=f32), c(lo_normal, dtype=f32), c(lo_position, dtype=f32),
                      c(lo_albedo, dtype=f32), c(lo_valid, dtype=np.bool_), c(hi_normal, dtype=f32),
                      c(hi_position, dtype=f32), c(hi_albedo, dtype=f32), c(hi_valid, dtype=np.bool_),
-                     _log2(sigma_normal), float(sigma_plane), float(sigma_albedo), float(np.pi / lo_valid.shape[0]))
+                     _log2(sigma_normal), float(sigma_plane), float(sigma_albedo), float(np.pi / lo_valid.shape[0]),
+                     int(row0), full_h)

@@ -21,9 +21,9 @@ import numpy as np
 from panoscan.errors import MissingDependencyError, PanoScanError
 from renderers.procedural.geometry import Material, World
 from renderers.procedural.lighting import CHANNELS, SunSky, bake_sunsky, register_split_integrator
-from renderers.procedural.sensor import register_spherical_sensor
+from renderers.procedural.sensor import register_band_sampler, register_spherical_sensor
 
-__all__ = ["import_mitsuba", "build_scene", "render_world"]
+__all__ = ["import_mitsuba", "build_scene", "render_world", "band_rows"]
 
 
 
@@ -127,11 +127,32 @@ def build_scene(mi: Any, world: World, *, height: int, sky: SunSky | None = None
     return mi.load_dict(desc)
 
 
-def _sensor(mi: Any, height: int) -> dict:
-    return {"type": register_spherical_sensor(mi),
-            "film": {"type": "hdrfilm", "width": 2 * int(height), "height": int(height),
-                     "rfilter": {"type": "box"}, "pixel_format": "rgb", "sample_border": False},
-            "sampler": {"type": "multijitter", "sample_count": 1}}
+def _sensor(mi: Any, height: int, band: tuple[int, int] | None = None) -> dict:
+    """The sensor of an ``height x 2 height`` film; ``band = (row0, rows)`` crops it to those rows."""
+    film: dict[str, Any] = {"type": "hdrfilm", "width": 2 * int(height), "height": int(height),
+                            "rfilter": {"type": "box"}, "pixel_format": "rgb", "sample_border": False}
+    sampler = "multijitter"
+    if band is not None:
+        film.update(crop_offset_x=0, crop_offset_y=int(band[0]), crop_width=2 * int(height),
+                    crop_height=int(band[1]))
+        sampler = register_band_sampler(mi)
+    return {"type": register_spherical_sensor(mi), "film": film,
+            "sampler": {"type": sampler, "sample_count": 1}}
+
+
+def band_rows(height: int, max_band_pixels: int) -> int:
+    """Rows of the bands a ``height``-row render is split into (``height``: one band).
+
+    The largest power of two dividing ``height`` whose band (``rows x 2 height`` pixels) fits in
+    ``max_band_pixels`` (at least 1 row); a band of a power-of-two number of rows starting at a multiple of
+    it renders bit-identical pixels (see :mod:`renderers.procedural.sensor`).
+    """
+    if 2 * height * height <= max_band_pixels:
+        return height
+    rows = height & -height  # largest power of two dividing height
+    while rows > 1 and 2 * height * rows > max_band_pixels:
+        rows //= 2
+    return rows
 
 
 def _integrator(mi: Any, sky: SunSky | None, *, rest: bool, max_depth: int) -> Any:
@@ -161,12 +182,20 @@ def _passes(spp: int, pixels: int, max_samples_per_pass: int) -> list[int]:
 
 def _render(mi: Any, scene: Any, sensor: Any, integrator: Any, spp: int, seed: int, max_samples_per_pass: int,
             tick: Any) -> np.ndarray:
-    """Average of ``spp`` samples per pixel (float32 ``H x W x C``), in bitwise-reproducible passes."""
-    film = sensor.film().size()
-    passes = _passes(spp, int(film[0]) * int(film[1]), max_samples_per_pass)
+    """Average of ``spp`` samples per pixel (float32 ``H x W x C``), in bitwise-reproducible passes.
+
+    A row-band sensor (:func:`_sensor` with ``band``) gives the band's rows of the full film's render: the
+    passes are those of the full film and the sampler's streams are shifted to the band's first sample.
+    """
+    film = sensor.film()
+    size, crop_offset = film.size(), film.crop_offset()
+    passes = _passes(spp, int(size[0]) * int(size[1]), max_samples_per_pass)
+    banded = int(film.crop_size()[1]) != int(size[1])
     acc: np.ndarray | None = None
     for i, k in enumerate(passes):
         pass_seed = int(np.random.SeedSequence([seed & 0xFFFFFFFF, i]).generate_state(1)[0])
+        if banded:
+            sensor.sampler().offset = int(crop_offset[1]) * int(size[0]) * k
         img = np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=k, seed=pass_seed),
                        dtype=np.float32, copy=True)  # own the memory: Mitsuba's tensor is freed here
         if len(passes) > 1:
@@ -218,7 +247,8 @@ def _split(img: np.ndarray, rest: bool) -> dict[str, np.ndarray]:
 def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: int,
                  variant: str = "llvm_ad_rgb", fallback: str = "scalar_rgb", max_samples_per_pass: int = 1 << 24,
                  progress: Any = None, lighting_scale: int = 1, lighting_spp: int | None = None,
-                 denoise: bool = True, sky_height: int = 256, timings: dict | None = None) -> tuple[np.ndarray, str]:
+                 denoise: bool = True, sky_height: int = 256, timings: dict | None = None,
+                 max_band_pixels: int = 1 << 21) -> tuple[np.ndarray, str]:
     """Render a world into an ``H x 2H x 3`` float32 linear RGB panorama; returns (rgb, variant used).
 
     The light seen directly and the sun's direct light are rendered at ``height`` with ``spp`` samples;
@@ -242,6 +272,8 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
         denoise: filter the noisy light (else it is averaged as rendered).
         sky_height: rows of the baked sky envmap.
         timings: optional dict that receives the seconds of each stage.
+        max_band_pixels: bound on the pixels of one band of the full-resolution render (memory: about
+            100 bytes a pixel); the bands give bit-identical pixels (:func:`band_rows`).
     """
     import time
 
@@ -250,6 +282,8 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
         raise PanoScanError(f"render_world: need height >= 2, spp >= 1, max_depth >= 1, lighting_spp >= 1, "
                             f"lighting_scale >= 1; got height={height}, spp={spp}, max_depth={max_depth}, "
                             f"lighting_spp={lspp}, lighting_scale={lighting_scale}")
+    if max_band_pixels < 1:
+        raise PanoScanError(f"render_world: max_band_pixels must be >= 1, got {max_band_pixels}")
     if height % lighting_scale or (height // lighting_scale) < 2:
         raise PanoScanError(f"render_world: height {height} must be a multiple of lighting_scale "
                             f"{lighting_scale} with at least 2 rows left")
@@ -263,7 +297,9 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
     halves = need_rest and denoise and lspp >= 2
     lo_h = height // lighting_scale
     n_lo = (2 if halves else 1) * len(_passes(lspp // 2 if halves else lspp, 2 * lo_h * lo_h, max_samples_per_pass))
+    rows = band_rows(height, max_band_pixels) if need_rest and lighting_scale > 1 else height
     n_hi = len(_passes(spp, 2 * height * height, max_samples_per_pass)) if lighting_scale > 1 or not need_rest else 0
+    n_hi *= height // rows
     total, done = n_lo * need_rest + n_hi, [0]
 
     def tick() -> None:
@@ -292,13 +328,6 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
                     rest=True)
     t["render_light"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if lighting_scale > 1:
-        hi = _split(_render(mi, scene, scene.sensors()[0], _integrator(mi, sky, rest=False, max_depth=max_depth),
-                            spp, seed, max_samples_per_pass, tick), rest=False)
-    else:
-        hi = lo
-    t["render_full"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
     if not denoise:
         if lighting_scale == 1:
             return _finish(lo["rgb"] + lo["rest"]), used
@@ -320,21 +349,41 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
         irr = atrous(irr, var, lo["normal"], lo["position"], lo["guide_albedo"], lo["valid"])
         del var
     del a, b
-    if lighting_scale > 1:
-        from renderers.procedural.denoise import upsample
-
-        irr = upsample(irr, lo["normal"], lo["position"], lo["guide_albedo"], lo["valid"], hi["normal"],
-                       hi["position"], hi["guide_albedo"], hi["valid"])
-    lo = None
-    irr *= np.maximum(hi["albedo"], ALBEDO_FLOOR)
-    irr[~hi["valid"]] = 0.0
-    rgb = hi["rgb"]
-    rgb += irr
-    del irr
     t["denoise"] = time.perf_counter() - t0
-    return _finish(rgb), used
+    if lighting_scale == 1:
+        t["render_full"] = 0.0
+        t0 = time.perf_counter()
+        irr *= np.maximum(lo["albedo"], ALBEDO_FLOOR)
+        irr[~lo["valid"]] = 0.0
+        rgb = lo["rgb"]
+        rgb += irr
+        t["denoise"] += time.perf_counter() - t0
+        return _finish(rgb), used
+    from renderers.procedural.denoise import upsample
+
+    # the full resolution in row bands (memory), each upsampled and combined as it comes: the same pixels
+    # as one full-film render (see _render and renderers.procedural.sensor)
+    integ_hi = _integrator(mi, sky, rest=False, max_depth=max_depth)
+    out = np.empty((height, 2 * height, 3), np.float32)
+    t["render_full"] = 0.0
+    for r0 in range(0, height, rows):
+        t0 = time.perf_counter()
+        sensor = scene.sensors()[0] if rows == height else mi.load_dict(_sensor(mi, height, (r0, rows)))
+        hi = _split(_render(mi, scene, sensor, integ_hi, spp, seed, max_samples_per_pass, tick), rest=False)
+        del sensor
+        t["render_full"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        band = upsample(irr, lo["normal"], lo["position"], lo["guide_albedo"], lo["valid"], hi["normal"],
+                        hi["position"], hi["guide_albedo"], hi["valid"], row0=r0, full_height=height)
+        band *= np.maximum(hi["albedo"], ALBEDO_FLOOR)
+        band[~hi["valid"]] = 0.0
+        band += hi["rgb"]
+        out[r0:r0 + rows] = band
+        del hi, band
+        t["denoise"] += time.perf_counter() - t0
+    return _finish(out, copy=False), used
 
 
-def _finish(rgb: np.ndarray) -> np.ndarray:
-    rgb = _sanitize(np.array(rgb, dtype=np.float32, copy=True))
+def _finish(rgb: np.ndarray, copy: bool = True) -> np.ndarray:
+    rgb = _sanitize(np.array(rgb, dtype=np.float32, copy=True) if copy else rgb)
     return np.maximum(rgb, 0.0, out=rgb)

@@ -11,6 +11,12 @@ rotation: x right, y down, z forward), is
 
 the inverse of ``phi = atan2(d_x, d_z)``, ``theta = asin(d_y)`` (positive down). Scene geometry is built in
 that frame (the ground is at +y) with the camera at the origin.
+
+Row bands (memory): a film cropped to rows ``[r0, r0 + h)`` with ``h`` a power of two and ``r0`` a multiple
+of ``h`` renders exactly the pixels of the uncropped film. Mitsuba hands the sensor crop-relative positions
+``s_y = p_y / h - r0 / h`` (exact in that case), which the sensor maps back to ``p_y * (1 / H)`` bit for bit,
+and :func:`register_band_sampler`'s sampler (a ``multijitter`` whose random streams are those of the
+sample's index in the full film) draws the same numbers as the full-film render.
 """
 
 from __future__ import annotations
@@ -19,12 +25,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SENSOR_NAME", "register_spherical_sensor", "equirect_direction", "direction_to_pixel"]
+__all__ = ["SENSOR_NAME", "SAMPLER_NAME", "register_spherical_sensor", "register_band_sampler", "equirect_direction", "direction_to_pixel"]
 
 #: The Mitsuba plugin name of the sensor.
 SENSOR_NAME = "panoscan_equirect"
+#: The Mitsuba plugin name of the band sampler.
+SAMPLER_NAME = "panoscan_band_multijitter"
 
 _registered: set[str] = set()
+_registered_sampler: set[str] = set()
 
 
 def equirect_direction(u: np.ndarray, v: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -58,8 +67,14 @@ def register_spherical_sensor(mi: Any) -> str:
             self._origin = mi.ScalarPoint3f(0.0, 0.0, 0.0)
 
         def _ray(self, time: Any, sample2: Any) -> Any:
+            film = self.film()
+            off, crop, size = film.crop_offset(), film.crop_size(), film.size()
+            y = sample2.y
+            if int(crop.y) != int(size.y) or int(off.y):  # a row band: back to full-film coordinates
+                y = (y + float(int(off.y) // int(crop.y))) * float(int(crop.y))
+                y = y * float(np.float32(1.0) / np.float32(int(size.y)))
             phi = (sample2.x - 0.5) * dr.two_pi
-            theta = (sample2.y - 0.5) * dr.pi
+            theta = (y - 0.5) * dr.pi
             st, ct = dr.sincos(theta)
             sp, cp = dr.sincos(phi)
             d = mi.Vector3f(ct * sp, st, ct * cp)
@@ -81,3 +96,85 @@ def register_spherical_sensor(mi: Any) -> str:
     mi.register_sensor(SENSOR_NAME, lambda props: EquirectSensor(props))
     _registered.add(variant)
     return SENSOR_NAME
+
+
+def register_band_sampler(mi: Any) -> str:
+    """Register the band sampler for the current variant (idempotent); returns its plugin name.
+
+    A ``multijitter`` sampler (property ``sample_count``) whose wavefront lane ``k`` draws the numbers of
+    lane ``k + offset`` of a full-film render (attribute ``offset``: the first sample of the band in the
+    full film's wavefront), so that a row band reproduces the full render's pixels exactly. It re-derives
+    Mitsuba's ``PCG32Sampler`` seeding (TEA of seed and lane) and per-pixel permutation seed for the
+    shifted lanes and writes them into an inner Mitsuba ``multijitter``, which draws the samples.
+    """
+    variant = mi.variant()
+    if variant in _registered_sampler:
+        return SAMPLER_NAME
+    import drjit as dr
+
+    class BandSampler(mi.Sampler):
+        """``multijitter`` with the random streams of lanes shifted by ``offset`` (see above)."""
+
+        def __init__(self, props: Any) -> None:
+            super().__init__(props)
+            count = int(props.get("sample_count", 4))
+            self.inner = mi.load_dict({"type": "multijitter", "sample_count": count})
+            self.offset = 0
+            self.spw = 0  # samples per wavefront; 0: the sample count (what Mitsuba's JIT render uses)
+            mi.Sampler.set_sample_count(self, count)
+
+        def set_sample_count(self, spp: int) -> None:
+            self.inner.set_sample_count(spp)
+            mi.Sampler.set_sample_count(self, self.inner.sample_count())
+
+        def set_samples_per_wavefront(self, n: int) -> None:
+            self.spw = int(n)
+            self.inner.set_samples_per_wavefront(n)
+            mi.Sampler.set_samples_per_wavefront(self, n)
+
+        def seed(self, seed: Any, wavefront_size: int = 0xFFFFFFFF) -> None:
+            # Mitsuba's render does not reach set_samples_per_wavefront of a Python sampler: set it here
+            spw_ = self.spw or self.sample_count()
+            self.inner.set_samples_per_wavefront(spw_)
+            mi.Sampler.seed(self, seed, wavefront_size)
+            self.inner.seed(seed, wavefront_size)
+            if not self.offset:
+                return
+            seed = mi.UInt32(seed)
+            idx = dr.arange(mi.UInt32, wavefront_size) + dr.opaque(mi.UInt32, self.offset)
+            v0, v1 = mi.sample_tea_32(dr.opaque(mi.UInt32, 0) + seed, idx)  # base seed 0 (the default)
+            rng = mi.PCG32()
+            rng.seed(mi.UInt64(v0), mi.UInt64(v1))
+            spw = dr.opaque(mi.UInt32, spw_)
+            perm = mi.sample_tea_32(dr.opaque(mi.UInt32, 0), spw * (idx // spw) + seed)[0]
+            new = [rng.state, rng.inc, None, perm]  # multijitter's traversal order: rng, dimension, permutation
+            pos = [0]
+
+            def swap(index: int, *_: Any) -> int:
+                k = pos[0]
+                pos[0] += 1
+                return index if new[k] is None else new[k].index
+
+            self.inner._traverse_1_cb_rw(swap)
+            if pos[0] != len(new):
+                raise RuntimeError(f"band sampler: unexpected multijitter state ({pos[0]} variables)")
+
+        def next_1d(self, active: Any = True) -> Any:
+            return self.inner.next_1d(active)
+
+        def next_2d(self, active: Any = True) -> Any:
+            return self.inner.next_2d(active)
+
+        def advance(self) -> None:
+            mi.Sampler.advance(self)
+            self.inner.advance()
+
+        def schedule_state(self) -> None:
+            self.inner.schedule_state()
+
+        def to_string(self) -> str:
+            return f"BandSampler[offset={self.offset}]"
+
+    mi.register_sampler(SAMPLER_NAME, lambda props: BandSampler(props))
+    _registered_sampler.add(variant)
+    return SAMPLER_NAME

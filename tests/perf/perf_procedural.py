@@ -11,12 +11,18 @@ display-referred values (``(rgb / y_white) ** (1 / 2.2)`` clipped to [0, 1], ``y
 percentile of the reference luminance) against the mean of the two references, and "corrected" for the
 reference's own noise: ``MSE(x, truth) ~= MSE(x, ref) - MSE(ref_a, ref_b) / 4``. The raw render (one
 render at ``spp``, no filter) is listed as the noisy baseline.
+
+Peak memory: ``--rss`` (default on) renders one ``--height`` panorama per family in a fresh subprocess and
+reports its peak resident set size (``resource.getrusage(RUSAGE_SELF).ru_maxrss``, whole process: Python,
+Mitsuba, LLVM and the render), the number a ``generate`` worker's memory budget is about.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -38,6 +44,31 @@ def psnr(x: np.ndarray, ref_a: np.ndarray, ref_b: np.ndarray) -> tuple[float, fl
     return 10 * np.log10(1 / mse), 10 * np.log10(1 / max(mse - noise, 1e-12))
 
 
+def _child_peak_rss(height: int, family: str, index: int, seed: int, threads: int) -> None:
+    """Render one panorama and print this process's peak RSS (MiB) and wall seconds as JSON."""
+    import resource
+
+    import drjit as dr
+    import numba
+
+    from renderers.procedural import ProceduralSource
+
+    dr.set_thread_count(threads)
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    t = time.perf_counter()
+    ProceduralSource(height=height).panorama(index, seed, family=family)
+    print(json.dumps({"peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                      "s": round(time.perf_counter() - t, 2)}))
+
+
+def peak_rss(height: int, family: str, index: int, seed: int, threads: int) -> dict:
+    """Peak RSS (MiB) and seconds of one panorama rendered in a fresh subprocess."""
+    out = subprocess.run([sys.executable, __file__, "--child-rss", str(height), "--families", family,
+                          "--index", str(index), "--seed", str(seed), "--threads", str(threads)],
+                         check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def main() -> None:
     """Print the table (and ``--json`` rows)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -48,7 +79,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--rss", action=argparse.BooleanOptionalAction, default=True,
+                    help="peak RSS of one --height panorama per family (fresh subprocess)")
+    ap.add_argument("--child-rss", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.child_rss:
+        _child_peak_rss(args.child_rss, args.families, args.index, args.seed, args.threads)
+        return
 
     import drjit as dr
     import numba
@@ -75,6 +112,9 @@ def main() -> None:
                 seed = int(world.params["render_seed"])
                 spp = max(src.config.spp, src.config.lighting_spp)  # what one render at 512 rows uses
                 src_512_density = src.config.px_per_m
+        if args.rss:
+            r = peak_rss(args.height, fam, args.index, args.seed, args.threads)
+            row[f"peak_rss_mib_{args.height}"], row[f"s_{args.height}_fresh_process"] = r["peak_rss_mib"], r["s"]
         if args.ref_spp:
             t = time.perf_counter()
             refs = [render_world(world, height=512, spp=args.ref_spp // 2, max_depth=src.config.max_depth,
@@ -102,6 +142,10 @@ def main() -> None:
         else:
             print(f"{fam:7s} 512x1024 {row['s_512']:6.1f} s   {args.height}x{2 * args.height} "
                   f"{row[f's_{args.height}']:6.1f} s {row[f'stages_{args.height}']}", flush=True)
+            if args.rss:
+                print(f"        peak RSS of one {args.height}-row panorama (fresh process): "
+                      f"{row[f'peak_rss_mib_{args.height}']:.0f} MiB "
+                      f"({row[f's_{args.height}_fresh_process']:.1f} s)", flush=True)
             if args.ref_spp:
                 print(f"        PSNR@512 vs {args.ref_spp}-spp ref: {row['psnr_db']:.2f} dB "
                       f"(noise-corrected {row['psnr_corrected_db']:.2f}); raw {spp} spp "

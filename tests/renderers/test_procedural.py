@@ -286,3 +286,51 @@ def test_identical_pixels_across_processes() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300,
                          cwd=root)
     assert out.stdout.strip().splitlines()[-1] == hashlib.sha256(here.rgb.tobytes()).hexdigest()
+
+
+def test_band_rows() -> None:
+    from renderers.procedural.render import band_rows
+
+    assert band_rows(2048, 1 << 21) == 512
+    assert band_rows(64, 1 << 40) == 64  # fits: one band
+    assert band_rows(96, 2 * 96 * 8) == 8  # a power of two dividing the height
+    assert band_rows(6, 24) == 2  # 6 = 2 * 3: at most 2-row bands
+    assert band_rows(6, 1) == 1
+
+
+def test_row_bands_give_identical_pixels() -> None:
+    """The full-resolution pass rendered in row bands equals the one-film render bit for bit."""
+    from renderers.procedural.render import render_world
+
+    src = ProceduralSource(height=48, lighting_height=12)
+    w = src.world(0, 3, family="street")
+    kw = {"height": 48, "spp": 2, "max_depth": 3, "seed": 7, "lighting_scale": 4, "lighting_spp": 4}
+    one, _ = render_world(w, max_band_pixels=1 << 30, **kw)
+    banded, _ = render_world(w, max_band_pixels=2 * 48 * 16, **kw)  # three 16-row bands
+    assert np.array_equal(one, banded)
+    assert float(one.max()) > 0
+    # and bands really are a different code path: a shifted seed changes pixels (the test can fail)
+    other, _ = render_world(w, max_band_pixels=2 * 48 * 16, **{**kw, "seed": 8})
+    assert not np.array_equal(one, other)
+
+
+def test_band_sampler_draws_the_full_wavefront_streams() -> None:
+    from renderers.procedural.render import import_mitsuba
+    from renderers.procedural.sensor import register_band_sampler
+
+    mi_, _ = import_mitsuba()
+
+    def draw(kind: str, size: int, offset: int = 0) -> np.ndarray:
+        s = mi_.load_dict({"type": kind, "sample_count": 2})
+        s.set_samples_per_wavefront(2)  # as Mitsuba's render does (2 samples per pixel in one pass)
+        if offset:
+            s.offset = offset
+        s.seed(mi_.UInt32(1234), size)
+        p, q = s.next_2d(), s.next_1d()
+        return np.array([np.array(p.x), np.array(p.y), np.array(q)])
+
+    full = draw("multijitter", 16)
+    name = register_band_sampler(mi_)
+    np.testing.assert_array_equal(draw(name, 8, offset=8), full[:, 8:])
+    np.testing.assert_array_equal(draw(name, 8), full[:, :8])
+    assert not np.array_equal(draw(name, 8, offset=4), full[:, 8:])
