@@ -113,8 +113,9 @@ class GenerateConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": {
-        "n": 6, "n_test": 2, "val_fraction": 0.25, "sensor": "davis240", "scan": "yaw-sweep",
-        "scan_overrides": {"speed_dps": [25.0, 30.0]}, "source_config": {"height": 512},
+        "n": 4, "n_test": 2, "val_fraction": 0.25, "sensor": "davis240", "scan": "yaw-sweep",
+        "scan_overrides": {"speed_dps": [25.0, 30.0], "yaw_extent_deg": [180.0, 180.0]},
+        "source_config": {"height": 512},
         "gt_height": 256,
     },
     "tiny": {
