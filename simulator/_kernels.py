@@ -20,12 +20,23 @@ Shot noise is drawn by thinning: candidates form a Poisson process at the pixel'
 interpolated linearly between the frames: an exact Poisson process with the intensity-dependent rate.
 
 The state is written back only where it changed: a pixel without events only stores its new signal, so
-the common case costs a few loads, one log and three stores.
+the common case costs a few loads, one log and three stores. Vectorised passes over a block decide which
+pixels have no event in the interval (their signal stays inside the threshold band at every sub-step end)
+and commit those; only the others are walked. In frames that need sub-steps, the sub-step pass works in
+tiles of ``_TILE`` pixels, each evaluating as many sub-steps as its brightest pixel needs.
 
-Events are written to per-block buffers (a block is a contiguous range of pixels, one prange iteration);
-a block whose buffer fills up stops *before* the pixel that did not fit (that pixel's state is not
+Layout (:func:`run_blocks`): the pixels are split into blocks (contiguous ranges); a block goes through all
+the frames of a chunk before the next block starts, so its state stays in the cache, and blocks are
+independent, so the caller runs them in any number of threads (the kernels release the GIL). Events are
+written to per-block buffers, with each frame's end recorded; :func:`gather_frames` merges them per frame.
+A block whose buffer fills up stops *before* the pixel that did not fit (that pixel's state is not
 written), so the caller can grow the buffers and resume. Event times are rounded to the nearest
 microsecond and clamped into (t0, t1], so the events of one interval all come before those of the next.
+
+Sub-step arithmetic (frames with ``dt * omega0 > filter_substep_fraction``): the sub-step count, its
+reciprocal, the bandwidth at each sub-step's middle and the sub-step length are computed the same way in
+the vectorised pass and in the walk; the filter coefficient ``e^-a`` above the series' range (a >= 0.5)
+is :func:`_exp_neg` (within 1.5 ulp of ``math.exp``, vectorisable).
 """
 
 from __future__ import annotations
@@ -34,10 +45,10 @@ import math
 
 import numpy as np
 from llvmlite import ir
-from numba import njit, prange, types, uint64
+from numba import njit, types, uint64
 from numba.extending import intrinsic
 
-__all__ = ["PRM", "FLAG_DEAD", "FLAG_HOT", "step_frame", "init_pixels", "gather_sorted", "lin_log",
+__all__ = ["PRM", "FLAG_DEAD", "FLAG_HOT", "run_blocks", "init_pixels", "gather_frames", "first_nonfinite", "lin_log",
            "uniform01"]
 
 #: Indices into the float64 parameter vector handed to the kernels.
@@ -108,7 +119,62 @@ def _bits_f32(typingctx, x):
     return sig, codegen
 
 
+@intrinsic
+def _f64_bits(typingctx, x):
+    """The bits of a float64 as an int64 (a no-op bitcast)."""
+    sig = types.int64(types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+
+    return sig, codegen
+
+
+@intrinsic
+def _bits_f64(typingctx, x):
+    """An int64's bits as a float64 (a no-op bitcast)."""
+    sig = types.float64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+
+    return sig, codegen
+
+
 _LN2 = 0.6931471805599453
+_LN2_HI = 6.93147180369123816490e-01  # ln 2 split so that k * _LN2_HI is exact (fdlibm)
+_LN2_LO = 1.90821492927058770002e-10
+_ROUND = 6755399441055744.0  # 1.5 * 2^52: adding it rounds to an integer, kept in the low mantissa bits
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _exp_neg(a):
+    """``e^-a`` for ``a >= 0`` (relative error < 3e-16; 0 beyond a = 708); branch-free, vectorisable.
+
+    ``-a = k ln 2 + r`` with |r| <= ln(2) / 2; ``e^r`` by its Taylor series to r^12; ``2^k`` built from
+    the bits of ``k`` (rounded by adding 1.5 * 2^52).
+    """
+    z = -a if a < 708.0 else -708.0
+    kd = z * 1.4426950408889634 + _ROUND
+    k = kd - _ROUND
+    r = (z - k * _LN2_HI) - k * _LN2_LO
+    p = 1.0 / 479001600.0
+    p = p * r + 1.0 / 39916800.0
+    p = p * r + 1.0 / 3628800.0
+    p = p * r + 1.0 / 362880.0
+    p = p * r + 1.0 / 40320.0
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    p = p * r + 1.0
+    p = p * r + 1.0
+    scale = _bits_f64((_f64_bits(kd) + np.int64(1023)) << np.int64(52))
+    return p * scale
+
+
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -166,7 +232,7 @@ def _leak_drift(key, p, ec, leak_rate, thr, jitter):
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _filter_coeffs(a):
-    """``(e^-a, (1 - e^-a) / a)`` for ``a >= 0``; a series below 0.5 (error < 3e-11), exp above."""
+    """``(e^-a, (1 - e^-a) / a)`` for ``a >= 0``; a series below 0.5 (error < 3e-11), :func:`_exp_neg` above."""
     if a < 0.5:
         phi = 1.0 / 3628800.0
         phi = phi * -a + 1.0 / 362880.0
@@ -179,7 +245,7 @@ def _filter_coeffs(a):
         phi = phi * -a + 0.5
         phi = phi * -a + 1.0
         return 1.0 - a * phi, phi
-    e = math.exp(-a)
+    e = _exp_neg(a)
     return e, (1.0 - e) / a
 
 
@@ -300,27 +366,311 @@ def _pass_store(frame, scale, s_ok, s_x1, s_lb, i_prev, x_prev, lpf, filt, keep_
             i_prev[q] = np.float32(i1 if i1 > 0.0 else 0.0) if ok else i_prev[q]
 
 
-@njit(parallel=True, cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def step_frame(frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
-               i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
-               block_lo, block_start, block_hi, phase, cap, buf_t, buf_pix, buf_p, block_n, s_x1, s_lb, s_ok):
-    """Advance every pixel from t0_us to t1_us (the new ``frame``, flat), writing its events.
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _n_substeps(amax, inv_frac, max_sub):
+    """Sub-steps (a float) of a pixel whose largest filter exponent over the interval is ``amax``."""
+    n = np.ceil(amax * inv_frac)
+    n = n if n < max_sub else float(max_sub)
+    return n if n > 1.0 else 1.0
 
-    ``ref`` is NaN while a pixel is refractory (until ``refr_until``); otherwise the reference at time t
-    (us) is ``ref - drift * (t - t_ref) * 1e-6``. ``noise_next`` is the time (us) of the next shot-noise
-    candidate, drawn at the rate ``noise_rate`` (the pixel's highest). ``x_prev`` is kept only with the
-    filter, ``i_prev`` only with the filter or noise.
 
-    Block ``b`` covers pixels ``block_lo[b]`` to ``block_hi[b]``. With ``phase[b] == 0`` it first runs the
-    vectorised passes (new signal of every pixel into the scratch ``s_*``, committed for the quiet ones) and
-    sets ``phase[b] = 1``; then it walks the other pixels from ``block_start[b]``, appending their events to
-    ``buf_*[b * cap + block_n[b] ...]``. On return ``block_start[b] == block_hi[b]`` unless the buffer
-    filled up; then ``block_start[b]`` is the first pixel not walked, and a second call (larger buffers,
-    same frame) resumes there.
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _seg(j, use_exp, nsegf, a1, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp, cn, ok):
+    """Sub-step ``j`` (a constant) of one pixel's filter (a no-op when ``j >= nsegf``); see :func:`_multi_tile`.
+
+    Returns the filtered signal and the input at the sub-step's end and the updated "no event" flag.
+    The coefficients are :func:`_filter_coeffs`' (the exponential evaluated only when ``use_exp``; without
+    it a sub-step with a >= 0.5 clears the flag, leaving the pixel to the walk). The same arithmetic as the
+    walk's sub-steps (``_walk_pixel``), operation for operation.
+    """
+    act = j < nsegf
+    last = j + 1 == nsegf
+    xb = x1 if last else x0 + dxn * (j + 1)
+    if j == 0:
+        one = nsegf == 1.0
+        bw = bw1 if one else bw0 + bws * 0.5
+        bw = bw if bw < 1.0 else 1.0
+        a = a1 * bw if one else hw * bw
+    else:
+        bw = bw0 + bws * (j + 0.5)
+        bw = bw if bw < 1.0 else 1.0
+        a = hw * bw
+    phi = 1.0 / 3628800.0
+    phi = phi * -a + 1.0 / 362880.0
+    phi = phi * -a + 1.0 / 40320.0
+    phi = phi * -a + 1.0 / 5040.0
+    phi = phi * -a + 1.0 / 720.0
+    phi = phi * -a + 1.0 / 120.0
+    phi = phi * -a + 1.0 / 24.0
+    phi = phi * -a + 1.0 / 6.0
+    phi = phi * -a + 0.5
+    phi = phi * -a + 1.0
+    e = 1.0 - a * phi
+    small = a < 0.5
+    if use_exp:
+        ex = _exp_neg(a)
+        phx = (1.0 - ex) / a
+        e = e if small else ex
+        phi = phi if small else phx
+        small = True
+    lb = xb - (xb - xa) * phi + (la - xa) * e
+    diff = lb - rf0 + dh * (j + 1)
+    ok_j = small and diff < cp and diff > -cn
+    return (lb if act else la), (xb if act else xa), (ok and ok_j) if act else ok
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _multi_tile(j0, slots, final, use_exp, frame, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, i_prev, x_prev,
+                lpf, s_x1, ref, cpos, cneg, t_ref, drift, noise_next, s_lb):
+    """Sub-steps ``j0`` to ``j0 + slots - 1`` (constants) of the filter and the band test at their ends.
+
+    For every pixel of a tile (vectorised). A pixel takes ``n = min(max_sub, ceil(a_max bw(max(I0, I1)) /
+    frac))`` sub-steps; its filtered signal is linear inside a sub-step and so is the reference, so the band
+    holds all along when it holds at every sub-step end. Reads the signal at the start of sub-step ``j0``
+    from ``s_lb`` when ``j0 > 0`` (``lpf`` otherwise) and writes it at the end of the last one there: the
+    signal at t1 where the pixel has no event in the interval, NaN where it may have one (then the walk
+    decides). In the ``final`` pass, pixels that need more than ``j0 + slots`` sub-steps are left to the walk.
+    """
+    inv1k = 1.0 / (1.0 + knee)
+    a_max = dt * omega0
+    for q in range(frame.shape[0]):
+        i1 = frame[q] * scale
+        i1 = i1 if i1 > 0.0 else 0.0
+        i0 = float(i_prev[q])
+        x0 = float(x_prev[q])
+        x1 = s_x1[q]
+        la = s_lb[q] if j0 > 0 else float(lpf[q])
+        ih = i0 if i0 > i1 else i1
+        bwh = (ih + knee) * inv1k
+        bwh = bwh if bwh < 1.0 else 1.0
+        nsegf = _n_substeps(a_max * bwh, inv_frac, max_sub)
+        inv_n = 1.0 / nsegf
+        h = dt * inv_n
+        hw = h * omega0
+        d = float(drift[q])
+        rf0 = float(ref[q]) - d * ((t0f - t_ref[q]) * 1e-6)
+        dh = d * h
+        ok = noise_next[q] > t1f
+        if final:
+            ok = ok and nsegf <= j0 + slots
+        cp = float(cpos[q])
+        cn = float(cneg[q])
+        dxn = (x1 - x0) * inv_n
+        bw0 = (i0 + knee) * inv1k
+        bws = ((i1 - i0) * inv_n) * inv1k
+        bw1 = (0.5 * (i0 + i1) + knee) * inv1k
+        xa = x0 + dxn * j0 if j0 > 0 else x0
+        la, xa, ok = _seg(j0, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp, cn, ok)
+        if slots > 1:
+            la, xa, ok = _seg(j0 + 1, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
+                              cn, ok)
+        if slots > 2:
+            la, xa, ok = _seg(j0 + 2, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
+                              cn, ok)
+        if slots > 3:
+            la, xa, ok = _seg(j0 + 3, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
+                              cn, ok)
+        if slots > 4:
+            la, xa, ok = _seg(j0 + 4, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
+                              cn, ok)
+        if slots > 5:
+            la, xa, ok = _seg(j0 + 5, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
+                              cn, ok)
+        s_lb[q] = la if ok else np.nan
+
+
+#: Pixels per tile of the sub-step pass (each tile evaluates as many sub-steps as its brightest pixel needs).
+_TILE = 128
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _single_tile(frame, scale, knee, a_max, frac, t1f, i_prev, x_prev, lpf, s_x1, ref, cpos, cneg, t_ref, drift,
+                 noise_next, s_lb):
+    """:func:`_pass_filter` and :func:`_pass_band` fused, for a tile whose pixels all take one step.
+
+    Writes the filtered signal at t1 where the pixel has no event, NaN where it may have one.
+    """
+    inv = 1.0 / (1.0 + knee)
+    for q in range(frame.shape[0]):
+        i1 = frame[q] * scale
+        i1 = i1 if i1 > 0.0 else 0.0
+        i0 = float(i_prev[q])
+        x0 = float(x_prev[q])
+        x1 = s_x1[q]
+        bw = (0.5 * (i0 + i1) + knee) * inv
+        bw = bw if bw < 1.0 else 1.0
+        ih = i0 if i0 > i1 else i1
+        bwh = (ih + knee) * inv
+        bwh = bwh if bwh < 1.0 else 1.0
+        a = a_max * bw
+        phi = 1.0 / 3628800.0
+        phi = phi * -a + 1.0 / 362880.0
+        phi = phi * -a + 1.0 / 40320.0
+        phi = phi * -a + 1.0 / 5040.0
+        phi = phi * -a + 1.0 / 720.0
+        phi = phi * -a + 1.0 / 120.0
+        phi = phi * -a + 1.0 / 24.0
+        phi = phi * -a + 1.0 / 6.0
+        phi = phi * -a + 0.5
+        phi = phi * -a + 1.0
+        e = 1.0 - a * phi
+        lb = x1 - (x1 - x0) * phi + (float(lpf[q]) - x0) * e
+        rf = float(ref[q]) - drift[q] * ((t1f - t_ref[q]) * 1e-6)
+        diff = lb - rf
+        ok = a_max * bwh <= frac and a < 0.5 and noise_next[q] > t1f and diff < cpos[q] and diff > -cneg[q]
+        s_lb[q] = lb if ok else np.nan
+
+
+# The variants of _multi_tile, each its own compilation unit (one huge function would take LLVM minutes).
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_0_2_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=0, slots=2, final=True, use_exp=False."""
+    _multi_tile(0, 2, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_0_3_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=0, slots=3, final=True, use_exp=False."""
+    _multi_tile(0, 3, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_0_4_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=0, slots=4, final=True, use_exp=False."""
+    _multi_tile(0, 4, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_0_6_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=0, slots=6, final=True, use_exp=False."""
+    _multi_tile(0, 6, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_0_4(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=0, slots=4, final=False, use_exp=False."""
+    _multi_tile(0, 4, False, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_4_4_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=4, slots=4, final=True, use_exp=False."""
+    _multi_tile(4, 4, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_0_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=0, slots=4, final=True, use_exp=True."""
+    _multi_tile(0, 4, True, True, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_0_4_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=0, slots=4, final=False, use_exp=True."""
+    _multi_tile(0, 4, False, True, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_4_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=4, slots=4, final=True, use_exp=True."""
+    _multi_tile(4, 4, True, True, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _pass_multi(frame, scale, knee, dt, omega0, frac, max_sub, t0f, t1f, i_prev, x_prev, lpf, s_x1, ref, cpos,
+                cneg, t_ref, drift, noise_next, s_lb):
+    """:func:`_multi_tile` over the tiles of a block, each with the sub-step count its brightest pixel needs.
+
+    The exponential is evaluated only in tiles where a sub-step may reach a >= 0.5 (a pixel at the
+    sub-step cap, or ``frac >= 0.5``); elsewhere the series is exact to 3e-11 and is what the walk uses.
+    More than 6 sub-steps take two passes (LLVM does not vectorise a loop body that large).
+    """
+    a_max = dt * omega0
+    inv_frac = 1.0 / frac
+    inv1k = 1.0 / (1.0 + knee)
+    npx = frame.shape[0]
+    for t in range(0, npx, _TILE):
+        e_ = min(t + _TILE, npx)
+        ih = 0.0
+        for q in range(t, e_):
+            v = frame[q] * scale
+            ih = v if v > ih else ih
+            v = float(i_prev[q])
+            ih = v if v > ih else ih
+        bwh = (ih + knee) * inv1k
+        bwh = bwh if bwh < 1.0 else 1.0
+        amax = a_max * bwh
+        ns = _n_substeps(amax, inv_frac, max_sub)  # the tile's largest count (the count grows with I)
+        use_exp = frac >= 0.5 or (ns >= max_sub and amax >= 0.5 * max_sub * (1.0 - 1e-9))
+        fr = frame[t:e_]
+        ip = i_prev[t:e_]
+        xp = x_prev[t:e_]
+        lp = lpf[t:e_]
+        sx = s_x1[t:e_]
+        rf = ref[t:e_]
+        cp = cpos[t:e_]
+        cn = cneg[t:e_]
+        tr = t_ref[t:e_]
+        dr = drift[t:e_]
+        nn = noise_next[t:e_]
+        lb = s_lb[t:e_]
+        if use_exp and ns <= 4.0:
+            _mt_0_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx,
+                        rf, cp, cn, tr, dr, nn, lb)
+        elif use_exp:
+            _mt_0_4_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx,
+                        rf, cp, cn, tr, dr, nn, lb)
+            _mt_4_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx,
+                        rf, cp, cn, tr, dr, nn, lb)
+        elif ns <= 1.0:  # the single-step arithmetic of frames without sub-steps
+            _single_tile(fr, scale, knee, a_max, frac, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb)
+        elif ns <= 2.0:
+            _mt_0_2_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                        cp, cn, tr, dr, nn, lb)
+        elif ns <= 3.0:
+            _mt_0_3_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                        cp, cn, tr, dr, nn, lb)
+        elif ns <= 4.0:
+            _mt_0_4_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                        cp, cn, tr, dr, nn, lb)
+        elif ns <= 6.0:
+            _mt_0_6_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                        cp, cn, tr, dr, nn, lb)
+        else:
+            _mt_0_4(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                        cp, cn, tr, dr, nn, lb)
+            _mt_4_4_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                        cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _pass_ok(s_lb, s_ok):
+    """``s_ok = 1`` where :func:`_pass_multi` found no event (a number, not NaN)."""
+    for q in range(s_lb.shape[0]):
+        v = s_lb[q]
+        s_ok[q] = 1 if v == v else 0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _walk_pixel(p, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
+                i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
+                s_x1, n, cap, base, buf_t, buf_pix, buf_p):
+    """Walk pixel ``p`` through the interval event by event; return the new buffer fill, -1 when full.
+
+    On -1 nothing of the pixel is written (its state and events stay as they were), so a later call with
+    larger buffers walks it again from scratch.
     """
     scale = prm[0]
     knee = prm[1]
-    log_knee = prm[2]
     omega0 = prm[3]
     frac = prm[4]
     max_sub = int(prm[5])
@@ -328,6 +678,186 @@ def step_frame(frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate,
     shot_smax = prm[7]
     t_refr = prm[8]
     jitter = prm[9]
+    leak_on = prm[11] > 0.0
+    noise_on = prm[12] > 0.0
+    filt = omega0 > 0.0
+    keep_i = filt or noise_on
+    dt = (t1_us - t0_us) * 1e-6
+    a_max = dt * omega0
+    t0f = float(t0_us)
+    inv1k = 1.0 / (1.0 + knee)
+    inv_frac = 1.0 / frac
+
+    i1 = frame[p] * scale
+    if not (i1 > 0.0):
+        i1 = 0.0
+    i1s = np.float32(i1)
+    x1 = s_x1[p]
+    i0 = float(i_prev[p])
+    la = float(lpf[p])
+    x0 = float(x_prev[p]) if filt else la
+    nseg = 1
+    inv_n = 1.0
+    if filt and a_max > frac:  # a frame with sub-steps: _multi_tile's arithmetic
+        bwh = (max(i0, i1) + knee) * inv1k
+        nsegf = _n_substeps(a_max * (bwh if bwh < 1.0 else 1.0), inv_frac, max_sub)
+        nseg = int(nsegf)
+        inv_n = 1.0 / nsegf
+        if nseg == 1:
+            bw = (0.5 * (i0 + i1) + knee) * inv1k
+            e, phi = _filter_coeffs(a_max * (bw if bw < 1.0 else 1.0))
+            lb = x1 - (x1 - x0) * phi + (la - x0) * e
+        else:
+            lb = la  # computed per segment below
+    elif filt:
+        e, phi = _filter_coeffs(a_max * _bandwidth(0.5 * (i0 + i1), knee))
+        lb = x1 - (x1 - x0) * phi + (la - x0) * e
+    else:
+        lb = x1
+    h = dt * inv_n
+    hw = h * omega0
+    dxn = (x1 - x0) * inv_n
+    bw0 = (i0 + knee) * inv1k
+    bws = ((i1 - i0) * inv_n) * inv1k
+    rf = float(ref[p])
+    tn_abs = noise_next[p] if noise_on else _INF
+    pend = rf != rf
+    d = float(drift[p])
+    tcur = 0.0
+    if pend:
+        ru = (refr_until[p] - t0f) * 1e-6
+    else:
+        ru = 0.0
+        if leak_on:
+            rf = rf - d * ((t0f - t_ref[p]) * 1e-6)
+    tn = (tn_abs - t0f) * 1e-6
+    r_max = float(noise_rate[p])
+    hot = (pflags[p] & FLAG_HOT) != 0
+    cp = float(cpos[p])
+    cn = float(cneg[p])
+    nc = np.int64(noise_count[p])
+    ec = np.int64(ev_count[p])
+    xa = x0
+    lb1 = lb
+    for j in range(nseg):
+        if nseg == 1:
+            ta = 0.0
+            tb = dt
+            xb = x1
+            lb = lb1
+        else:  # the same arithmetic as _seg
+            last = j == nseg - 1
+            ta = j * h
+            tb = dt if last else (j + 1) * h
+            xb = x1 if last else x0 + dxn * float(j + 1)
+            bw = bw0 + bws * (j + 0.5)
+            bw = bw if bw < 1.0 else 1.0
+            e, phi = _filter_coeffs(hw * bw)
+            lb = xb - (xb - xa) * phi + (la - xa) * e
+        if not pend:  # bring the reference to the segment start
+            rf -= d * (ta - tcur)
+            tcur = ta
+            if tn > tb:  # no crossing when the band holds at both ends
+                diff_b = lb - rf + d * (tb - ta)
+                if diff_b < cp and diff_b > -cn:
+                    la = lb
+                    xa = xb
+                    continue
+        elif ru > tb and tn > tb:
+            la = lb
+            xa = xb
+            continue
+        sl = (lb - la) / (tb - ta)
+        while True:
+            t_sig = _INF
+            pol = 0
+            if not pend:
+                diff = la + sl * (tcur - ta) - rf
+                g = sl + d
+                if g > 0.0:
+                    gap = cp - diff
+                    t_sig = tcur + (gap / g if gap > 0.0 else 0.0)
+                    pol = 1
+                elif g < 0.0:
+                    gap = -cn - diff
+                    t_sig = tcur + (gap / g if gap < 0.0 else 0.0)
+                    pol = -1
+            elif ru <= tn and ru <= tb:
+                # end of the refractory period: the reference takes the signal's value
+                tcur = ru if ru > ta else ta
+                rf = la + sl * (tcur - ta)
+                pend = False
+                continue
+            is_noise = tn <= t_sig
+            te = tn if is_noise else t_sig
+            if te > tb:
+                break
+            if is_noise:
+                nc += 1
+                tn = te - math.log(uniform01(key, p, nc, _S_NOISE_EXP)) / r_max
+                if pend:
+                    continue  # inside the refractory period: dropped
+                if not hot:  # thinning: keep with probability rate(I(te)) / max rate
+                    it = i0 + (i1 - i0) * (te / dt)
+                    keep = (1.0 - (1.0 - shot_k) * _bandwidth(it, knee)) / shot_smax
+                    if uniform01(key, p, nc, _S_NOISE_ACCEPT) > keep:
+                        continue
+                pol = 1 if uniform01(key, p, nc, _S_NOISE_POL) <= p_on[p] else -1
+            if n >= cap:
+                return -1
+            tu = int(round(te * 1e6))
+            if tu < 1:
+                tu = 1
+            t_ev = t0_us + tu
+            if t_ev > t1_us:
+                t_ev = t1_us
+            k = base + n
+            buf_t[k] = t_ev
+            buf_pix[k] = p
+            buf_p[k] = pol
+            n += 1
+            ec += 1
+            if t_refr > 0.0:
+                pend = True
+                ru = te + t_refr
+            elif is_noise:
+                rf = la + sl * (te - ta)
+                tcur = te
+            else:
+                rf = rf - d * (te - tcur) + (cp if pol > 0 else -cn)
+                tcur = te
+            d = _leak_drift(key, p, ec, leak_rate[p], cp, jitter)
+        la = lb
+        xa = xb
+    if keep_i:
+        i_prev[p] = i1s
+    if filt:
+        x_prev[p] = x1
+    lpf[p] = lb
+    if pend:
+        ref[p] = np.nan
+        refr_until[p] = t0f + ru * 1e6
+    else:
+        ref[p] = rf
+        t_ref[p] = t0f + tcur * 1e6
+    drift[p] = d
+    if noise_on:
+        noise_next[p] = t0f + tn * 1e6
+    noise_count[p] = nc
+    ev_count[p] = ec
+    return n
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _passes(fr, t0_us, t1_us, prm, cpos, cneg, i_prev, x_prev, lpf, ref, t_ref, drift, noise_next,
+            s_x1, s_lb, s_ok):
+    """The vectorised passes over one block's pixels (views indexed from 0) for the interval (t0, t1]."""
+    scale = prm[0]
+    knee = prm[1]
+    log_knee = prm[2]
+    omega0 = prm[3]
+    frac = prm[4]
+    max_sub = int(prm[5])
     log_floor = prm[10]
     leak_on = prm[11] > 0.0
     noise_on = prm[12] > 0.0
@@ -339,253 +869,171 @@ def step_frame(frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate,
     a_max = dt * omega0
     t0f = float(t0_us)
     t1f = float(t1_us)
-    n_blocks = block_start.shape[0]
-    for b in prange(n_blocks):
-        n = block_n[b]
-        base = b * cap
+    _pass_linlog(fr, scale, knee, log_knee, inv_knee, log_floor, s_x1)
+    s_sig = s_x1
+    if filt and a_max > frac:  # some pixels may need sub-steps
+        _pass_multi(fr, scale, knee, dt, omega0, frac, max_sub, t0f, t1f, i_prev, x_prev, lpf, s_x1, ref, cpos,
+                    cneg, t_ref, drift, noise_next, s_lb)
+        _pass_ok(s_lb, s_ok)
+    else:
+        if filt:
+            _pass_filter(fr, scale, knee, a_max, frac, i_prev, x_prev, lpf, s_x1, s_lb)
+            s_sig = s_lb
+        if dyn:
+            _pass_band(t1f, s_sig, ref, cpos, cneg, t_ref, drift, noise_next, s_ok, True)
+        else:
+            _pass_band(t1f, s_sig, ref, cpos, cneg, t_ref, drift, noise_next, s_ok, False)
+    if filt:
+        if keep_i:
+            _pass_store(fr, scale, s_ok, s_x1, s_lb, i_prev, x_prev, lpf, True, True)
+        else:
+            _pass_store(fr, scale, s_ok, s_x1, s_lb, i_prev, x_prev, lpf, True, False)
+    elif keep_i:
+        _pass_store(fr, scale, s_ok, s_x1, s_lb, i_prev, x_prev, lpf, False, True)
+    else:
+        _pass_store(fr, scale, s_ok, s_x1, s_lb, i_prev, x_prev, lpf, False, False)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
+               i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
+               block_lo, block_hi, block_frame, block_start, phase, cap, buf_t, buf_pix, buf_p, block_n,
+               frame_end, s_x1, s_lb, s_ok):
+    """Advance the pixel blocks ``blocks`` through the frames of a chunk (``frames`` T x n_pixels).
+
+    Frame ``k`` covers the interval ``(times[k], times[k + 1]]``. A block is a contiguous range of pixels
+    ``block_lo[b]`` to ``block_hi[b]``; it goes through all the frames before the next block starts, so its
+    state stays in the cache. Blocks are independent: any subset may run in any thread.
+
+    ``ref`` is NaN while a pixel is refractory (until ``refr_until``); otherwise the reference at time t
+    (us) is ``ref - drift * (t - t_ref) * 1e-6``. ``noise_next`` is the time (us) of the next shot-noise
+    candidate, drawn at the rate ``noise_rate`` (the pixel's highest). ``x_prev`` is kept only with the
+    filter, ``i_prev`` only with the filter or noise.
+
+    Per frame a block first runs the vectorised passes (the new signal of every pixel into the scratch
+    ``s_*``, committed for the pixels without events) and sets ``phase[b] = 1``; then it walks the other
+    pixels from ``block_start[b]``, appending their events to ``buf_*[b * cap + block_n[b] ...]``, and
+    records ``frame_end[b, k] = block_n[b]``. Blocks start at frame ``block_frame[b]``. A block whose buffer
+    fills up stops before the pixel that did not fit (``block_frame[b]`` the frame, ``block_start[b]`` the
+    pixel, its state untouched); a second call (larger buffers) resumes there.
+    """
+    n_frames = frames.shape[0]
+    for bi in range(blocks.shape[0]):
+        b = blocks[bi]
         lo = block_lo[b]
         hi = block_hi[b]
-        if phase[b] == 0:
-            fr = frame[lo:hi]
-            sx1 = s_x1[lo:hi]
-            slb = s_lb[lo:hi]
-            sok = s_ok[lo:hi]
-            ip = i_prev[lo:hi]
-            xp = x_prev[lo:hi]
-            lp = lpf[lo:hi]
-            _pass_linlog(fr, scale, knee, log_knee, inv_knee, log_floor, sx1)
-            s_sig = sx1
-            if filt:
-                _pass_filter(fr, scale, knee, a_max, frac, ip, xp, lp, sx1, slb)
-                s_sig = slb
-            if dyn:
-                _pass_band(t1f, s_sig, ref[lo:hi], cpos[lo:hi], cneg[lo:hi], t_ref[lo:hi], drift[lo:hi],
-                           noise_next[lo:hi], sok, True)
-            else:
-                _pass_band(t1f, s_sig, ref[lo:hi], cpos[lo:hi], cneg[lo:hi], t_ref[lo:hi], drift[lo:hi],
-                           noise_next[lo:hi], sok, False)
-            if filt:
-                if keep_i:
-                    _pass_store(fr, scale, sok, sx1, slb, ip, xp, lp, True, True)
-                else:
-                    _pass_store(fr, scale, sok, sx1, slb, ip, xp, lp, True, False)
-            elif keep_i:
-                _pass_store(fr, scale, sok, sx1, slb, ip, xp, lp, False, True)
-            else:
-                _pass_store(fr, scale, sok, sx1, slb, ip, xp, lp, False, False)
-            phase[b] = 1
-        p = block_start[b]
-        while p < hi:
-            if s_ok[p]:
-                p += 1
-                continue
-            i1 = frame[p] * scale
-            if not (i1 > 0.0):
-                i1 = 0.0
-            i1s = np.float32(i1)
-            x1 = s_x1[p]
-            i0 = float(i_prev[p])
-            la = float(lpf[p])
-            x0 = float(x_prev[p]) if filt else la
-            nseg = 1
-            if filt:
-                amax = a_max * _bandwidth(max(i0, i1), knee)
-                if amax > frac:
-                    nseg = min(max_sub, int(math.ceil(amax / frac)))
-                    lb = la  # computed per segment below
-                else:
-                    e, phi = _filter_coeffs(a_max * _bandwidth(0.5 * (i0 + i1), knee))
-                    lb = x1 - (x1 - x0) * phi + (la - x0) * e
-            else:
-                lb = x1
-            rf = float(ref[p])
-            tn_abs = noise_next[p] if noise_on else _INF
-            # ---- general path
-            pend = rf != rf
-            d = float(drift[p])
-            tcur = 0.0
-            if pend:
-                ru = (refr_until[p] - t0f) * 1e-6
-            else:
-                ru = 0.0
-                if leak_on:
-                    rf = rf - d * ((t0f - t_ref[p]) * 1e-6)
-            tn = (tn_abs - t0f) * 1e-6
-            r_max = float(noise_rate[p])
-            hot = (pflags[p] & FLAG_HOT) != 0
-            cp = float(cpos[p])
-            cn = float(cneg[p])
-            nc = np.int64(noise_count[p])
-            ec = np.int64(ev_count[p])
-            xa = x0
-            lb1 = lb
-            overflow = False
-            n_pixel_start = n
-            for j in range(nseg):
-                if nseg == 1:
-                    ta = 0.0
-                    tb = dt
-                    xb = x1
-                    lb = lb1
-                else:
-                    ta = dt * j / nseg
-                    tb = dt if j == nseg - 1 else dt * (j + 1) / nseg
-                    xb = x0 + (x1 - x0) * ((j + 1) / nseg)
-                    im = i0 + (i1 - i0) * ((j + 0.5) / nseg)
-                    e, phi = _filter_coeffs((tb - ta) * omega0 * _bandwidth(im, knee))
-                    lb = xb - (xb - xa) * phi + (la - xa) * e
-                if not pend:  # bring the reference to the segment start
-                    rf -= d * (ta - tcur)
-                    tcur = ta
-                    if tn > tb:  # no crossing when the band holds at both ends
-                        diff_b = lb - rf + d * (tb - ta)
-                        if diff_b < cp and diff_b > -cn:
-                            la = lb
-                            xa = xb
-                            continue
-                elif ru > tb and tn > tb:
-                    la = lb
-                    xa = xb
+        base = b * cap
+        n = block_n[b]
+        k = block_frame[b]
+        full = False
+        while k < n_frames:
+            frame = frames[k]
+            t0_us = times[k]
+            t1_us = times[k + 1]
+            if phase[b] == 0:
+                _passes(frame[lo:hi], t0_us, t1_us, prm, cpos[lo:hi], cneg[lo:hi], i_prev[lo:hi], x_prev[lo:hi],
+                        lpf[lo:hi], ref[lo:hi], t_ref[lo:hi], drift[lo:hi], noise_next[lo:hi], s_x1[lo:hi],
+                        s_lb[lo:hi], s_ok[lo:hi])
+                phase[b] = 1
+                block_start[b] = lo
+            p = block_start[b]
+            while p < hi:
+                if s_ok[p]:
+                    p += 1
                     continue
-                sl = (lb - la) / (tb - ta)
-                while True:
-                    t_sig = _INF
-                    pol = 0
-                    if not pend:
-                        diff = la + sl * (tcur - ta) - rf
-                        g = sl + d
-                        if g > 0.0:
-                            gap = cp - diff
-                            t_sig = tcur + (gap / g if gap > 0.0 else 0.0)
-                            pol = 1
-                        elif g < 0.0:
-                            gap = -cn - diff
-                            t_sig = tcur + (gap / g if gap < 0.0 else 0.0)
-                            pol = -1
-                    elif ru <= tn and ru <= tb:
-                        # end of the refractory period: the reference takes the signal's value
-                        tcur = ru if ru > ta else ta
-                        rf = la + sl * (tcur - ta)
-                        pend = False
-                        continue
-                    is_noise = tn <= t_sig
-                    te = tn if is_noise else t_sig
-                    if te > tb:
-                        break
-                    if is_noise:
-                        nc += 1
-                        tn = te - math.log(uniform01(key, p, nc, _S_NOISE_EXP)) / r_max
-                        if pend:
-                            continue  # inside the refractory period: dropped
-                        if not hot:  # thinning: keep with probability rate(I(te)) / max rate
-                            it = i0 + (i1 - i0) * (te / dt)
-                            keep = (1.0 - (1.0 - shot_k) * _bandwidth(it, knee)) / shot_smax
-                            if uniform01(key, p, nc, _S_NOISE_ACCEPT) > keep:
-                                continue
-                        pol = 1 if uniform01(key, p, nc, _S_NOISE_POL) <= p_on[p] else -1
-                    if n >= cap:
-                        overflow = True
-                        break
-                    tu = int(round(te * 1e6))
-                    if tu < 1:
-                        tu = 1
-                    t_ev = t0_us + tu
-                    if t_ev > t1_us:
-                        t_ev = t1_us
-                    k = base + n
-                    buf_t[k] = t_ev
-                    buf_pix[k] = p
-                    buf_p[k] = pol
-                    n += 1
-                    ec += 1
-                    if t_refr > 0.0:
-                        pend = True
-                        ru = te + t_refr
-                    elif is_noise:
-                        rf = la + sl * (te - ta)
-                        tcur = te
-                    else:
-                        rf = rf - d * (te - tcur) + (cp if pol > 0 else -cn)
-                        tcur = te
-                    d = _leak_drift(key, p, ec, leak_rate[p], cp, jitter)
-                if overflow:
+                m = _walk_pixel(p, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
+                                i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count,
+                                ev_count, s_x1, n, cap, base, buf_t, buf_pix, buf_p)
+                if m < 0:
+                    full = True
                     break
-                la = lb
-                xa = xb
-            if overflow:
-                n = n_pixel_start  # drop this pixel's partial events; it is walked again on resume
+                n = m
+                p += 1
+            if full:
+                block_start[b] = p
                 break
-            if keep_i:
-                i_prev[p] = i1s
-            if filt:
-                x_prev[p] = x1
-            lpf[p] = lb
-            if pend:
-                ref[p] = np.nan
-                refr_until[p] = t0f + ru * 1e6
-            else:
-                ref[p] = rf
-                t_ref[p] = t0f + tcur * 1e6
-            drift[p] = d
-            if noise_on:
-                noise_next[p] = t0f + tn * 1e6
-            noise_count[p] = nc
-            ev_count[p] = ec
-            p += 1
-        block_start[b] = p
+            frame_end[b, k] = n
+            phase[b] = 0
+            k += 1
+        block_frame[b] = k
         block_n[b] = n
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def gather_sorted(buf_t, buf_pix, buf_p, block_n, cap, t0_us, t1_us, width, npix, out):
-    """Write the blocks' events into ``out`` sorted by (t, pixel index, generation order).
+def gather_frames(k0, k1, buf_t, buf_pix, buf_p, cap, frame_end, times, offsets, width, npix, out):
+    """Write the events of frames ``k0`` to ``k1 - 1`` into ``out[offsets[k]:offsets[k + 1]]``, sorted.
 
-    The blocks hold pixels in increasing order and each pixel's events in time order, so a stable
-    counting sort on t (one bin per microsecond of the interval) gives that order; for long intervals
-    with few events a stable merge sort on the key ``(t - t0) * n_pixels + pixel`` does the same.
+    Order within a frame: (t, pixel index, generation order). The blocks hold pixels in increasing order
+    and each pixel's events in time order, so a stable counting sort on t (one bin per microsecond of the
+    interval) gives that order; for long intervals with few events a stable merge sort on the key
+    ``(t - t0) * n_pixels + pixel`` does the same.
     """
-    nb = block_n.shape[0]
-    total = 0
-    for b in range(nb):
-        total += block_n[b]
-    nbins = t1_us - t0_us
-    if nbins <= 4 * total + 4096:
-        counts = np.zeros(nbins + 1, np.int64)
-        for b in range(nb):
-            base = b * cap
-            for i in range(base, base + block_n[b]):
-                counts[buf_t[i] - t0_us] += 1
-        acc = 0
-        for k in range(nbins + 1):
-            c = counts[k]
-            counts[k] = acc
-            acc += c
-        for b in range(nb):
-            base = b * cap
-            for i in range(base, base + block_n[b]):
-                slot = buf_t[i] - t0_us
-                j = counts[slot]
-                counts[slot] = j + 1
+    nb = frame_end.shape[0]
+    for k in range(k0, k1):
+        o = offsets[k]
+        total = offsets[k + 1] - o
+        if total == 0:
+            continue
+        t0_us = times[k]
+        nbins = times[k + 1] - t0_us
+        if nbins <= 4 * total + 4096:
+            counts = np.zeros(nbins + 1, np.int64)
+            for b in range(nb):
+                base = b * cap
+                s = base + (frame_end[b, k - 1] if k > 0 else 0)
+                for i in range(s, base + frame_end[b, k]):
+                    counts[buf_t[i] - t0_us] += 1
+            acc = o
+            for s in range(nbins + 1):
+                c = counts[s]
+                counts[s] = acc
+                acc += c
+            for b in range(nb):
+                base = b * cap
+                s = base + (frame_end[b, k - 1] if k > 0 else 0)
+                for i in range(s, base + frame_end[b, k]):
+                    slot = buf_t[i] - t0_us
+                    j = counts[slot]
+                    counts[slot] = j + 1
+                    pix = buf_pix[i]
+                    out[j].x = pix % width
+                    out[j].y = pix // width
+                    out[j].t = buf_t[i]
+                    out[j].p = buf_p[i]
+        else:
+            keys = np.empty(total, np.int64)
+            src = np.empty(total, np.int64)
+            m = 0
+            for b in range(nb):
+                base = b * cap
+                s = base + (frame_end[b, k - 1] if k > 0 else 0)
+                for i in range(s, base + frame_end[b, k]):
+                    keys[m] = (buf_t[i] - t0_us) * npix + buf_pix[i]
+                    src[m] = i
+                    m += 1
+            order = np.argsort(keys, kind="mergesort")
+            for j in range(total):
+                i = src[order[j]]
                 pix = buf_pix[i]
-                out[j].x = pix % width
-                out[j].y = pix // width
-                out[j].t = buf_t[i]
-                out[j].p = buf_p[i]
-    else:
-        keys = np.empty(total, np.int64)
-        src = np.empty(total, np.int64)
-        m = 0
-        for b in range(nb):
-            base = b * cap
-            for i in range(base, base + block_n[b]):
-                keys[m] = (buf_t[i] - t0_us) * npix + buf_pix[i]
-                src[m] = i
-                m += 1
-        order = np.argsort(keys, kind="mergesort")
-        for j in range(total):
-            i = src[order[j]]
-            pix = buf_pix[i]
-            out[j].x = pix % width
-            out[j].y = pix // width
-            out[j].t = buf_t[i]
-            out[j].p = buf_p[i]
+                out[o + j].x = pix % width
+                out[o + j].y = pix // width
+                out[o + j].t = buf_t[i]
+                out[o + j].p = buf_p[i]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
+def first_nonfinite(flat):
+    """Index of the first NaN or Inf of the float32 vector ``flat``, -1 when all values are finite."""
+    step = 4096
+    zero = np.float32(0.0)
+    for s in range(0, flat.shape[0], step):
+        e = min(s + step, flat.shape[0])
+        acc = zero
+        for i in range(s, e):
+            acc += flat[i] * zero  # NaN exactly when some value is NaN or +-Inf
+        if acc != acc:
+            for i in range(s, e):
+                v = flat[i]
+                if not (v - v == 0.0):
+                    return i
+    return -1

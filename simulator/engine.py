@@ -8,11 +8,12 @@ frames are fed one at a time, in chunks of any size, or all at once, and whateve
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
-from collections.abc import Iterator
+import os
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,10 @@ from simulator.core import STATE_FIELDS, new_state, param_vector, pixel_params, 
 
 __all__ = ["EventSimulator", "simulate"]
 
-_MAX_BLOCKS = 64
+#: Pixels per block (a block's state, ~100 bytes a pixel, stays in the L2 cache through a chunk of frames).
+_BLOCK_PIXELS = 4096
+#: At most this many frames per kernel call: the event buffers hold the events of one call.
+_MAX_FRAMES_PER_CALL = 64
 
 
 class EventSimulator:
@@ -40,7 +44,9 @@ class EventSimulator:
         height: sensor height in pixels.
         config: the pixel model (``SimulatorConfig()`` when None).
         seed: non-negative integer; the fixed pattern and every random draw derive from it.
-        num_threads: numba threads for the kernels (None: numba's setting, i.e. ``NUMBA_NUM_THREADS``).
+        num_threads: threads for the kernels (None: numba's current setting, ``numba.get_num_threads()``,
+            read at each :meth:`feed`). The kernels run in a thread pool of their own (they release the
+            GIL), not in numba's threading layer: no OpenMP spin-waiting on a busy machine.
     """
 
     def __init__(self, width: int, height: int, config: SimulatorConfig | None = None, seed: int = 0, *,
@@ -64,14 +70,15 @@ class EventSimulator:
         self._pix = pixel_params(config, self.width, self.height, self.seed)
         self._prm = param_vector(config)
         npix = self.width * self.height
-        nb = max(1, min(_MAX_BLOCKS, npix // 256))
+        nb = max(1, -(-npix // _BLOCK_PIXELS), min(8, npix // 256))  # a few blocks even on small sensors
         edges = np.linspace(0, npix, nb + 1).round().astype(np.int64)
         self._block_lo = edges[:-1].copy()
         self._block_hi = edges[1:].copy()
         self._block_start = np.empty(nb, np.int64)
+        self._block_frame = np.zeros(nb, np.int64)
         self._block_n = np.zeros(nb, np.int64)
         self._cap = 0
-        self._grow(max(1024, (2 * npix) // nb))
+        self._grow(max(1024, int(edges[1] - edges[0])))
         self._phase = np.zeros(nb, np.uint8)
         self._s_x1 = np.empty(npix, np.float64)  # scratch of the vectorised passes
         self._s_lb = np.empty(npix, np.float64)
@@ -162,25 +169,29 @@ class EventSimulator:
 
     # ------------------------------------------------------------------ feeding
     def _grow(self, cap: int) -> None:
-        self._cap = int(cap)
-        size = self._cap * len(self._block_lo)
-        self._buf_t = np.empty(size, np.int64)
-        self._buf_pix = np.empty(size, np.int32)
-        self._buf_p = np.empty(size, np.int8)
+        """Set the per-block event capacity to ``cap``, keeping the events the blocks hold."""
+        cap = int(cap)
+        nb = len(self._block_lo)
+        old = getattr(self, "_buf_t", None)
+        buf_t = np.empty(cap * nb, np.int64)
+        buf_pix = np.empty(cap * nb, np.int32)
+        buf_p = np.empty(cap * nb, np.int8)
+        if old is not None:
+            for b, n in enumerate(self._block_n.tolist()):
+                if n:
+                    src, dst = slice(b * self._cap, b * self._cap + n), slice(b * cap, b * cap + n)
+                    buf_t[dst] = self._buf_t[src]
+                    buf_pix[dst] = self._buf_pix[src]
+                    buf_p[dst] = self._buf_p[src]
+        self._cap = cap
+        self._buf_t, self._buf_pix, self._buf_p = buf_t, buf_pix, buf_p
 
-    @contextlib.contextmanager
-    def _threads(self) -> Iterator[None]:
-        if self.num_threads is None:
-            yield
-            return
+    def _thread_count(self) -> int:
+        if self.num_threads is not None:
+            return self.num_threads
         import numba
 
-        before = numba.get_num_threads()
-        numba.set_num_threads(min(self.num_threads, numba.config.NUMBA_NUM_THREADS))
-        try:
-            yield
-        finally:
-            numba.set_num_threads(before)
+        return int(numba.get_num_threads())
 
     def _check(self, frames: Any, t_us: Any) -> tuple[np.ndarray, np.ndarray]:
         arr = np.asarray(frames)
@@ -210,20 +221,25 @@ class EventSimulator:
         if tt.size and self._t_prev is not None and tt[0] <= self._t_prev:
             raise PanoScanError(f"timestamps must increase strictly: frame at {tt[0]} us follows the previous "
                                 f"frame at {self._t_prev} us")
+        npix = self.width * self.height
+        flat = np.ascontiguousarray(arr, dtype=np.float32).reshape(arr.shape[0], npix)
         if np.issubdtype(arr.dtype, np.floating):
-            for k in range(arr.shape[0]):  # one frame at a time: no temporary of the chunk's size
-                if not np.isfinite(arr[k]).all():
-                    y, x = np.argwhere(~np.isfinite(arr[k]))[0]
-                    what = "NaN" if np.isnan(arr[k, y, x]) else "Inf"
-                    where = f"frame {k} (t={tt[k]} us), " if not single else ""
-                    raise PanoScanError(f"frame values must be finite: {what} at {where}y={y}, x={x}")
-        return arr, tt
+            bad = K.first_nonfinite(flat.reshape(-1)) if flat.size else -1
+            if bad >= 0:  # values that overflow float32 are reported on the input too
+                k, pix = divmod(int(bad), npix)
+                y, x = divmod(pix, self.width)
+                what = "NaN" if np.isnan(arr[k, y, x]) else "Inf"
+                where = f"frame {k} (t={tt[k]} us), " if not single else ""
+                raise PanoScanError(f"frame values must be finite: {what} at {where}y={y}, x={x}")
+        return flat, tt
 
     def feed(self, frames: np.ndarray, t_us: int | np.ndarray) -> np.ndarray:
         """Feed one frame (H x W, ``t_us`` an int) or a chunk (T x H x W, ``t_us`` T ints).
 
         Frames are linear luminance (float32, other real dtypes are converted); negative values count as 0.
-        Timestamps are int64 microseconds, strictly increasing across calls.
+        Timestamps are int64 microseconds, strictly increasing across calls. A chunk is processed in one
+        kernel call per at most ``_MAX_FRAMES_PER_CALL`` frames (each block of pixels goes through all of
+        them while its state is in the cache), so larger chunks amortise the per-call cost.
 
         Returns:
             the events of the intervals since the previous frame (EVENT_DTYPE), sorted by t (see module).
@@ -232,63 +248,99 @@ class EventSimulator:
             PanoScanError: wrong shape, a NaN/Inf value, or timestamps that do not increase. Nothing of the
                 chunk is processed then.
         """
-        arr, tt = self._check(frames, t_us)
-        out = []
-        with self._threads():
-            for k in range(arr.shape[0]):
-                frame = np.ascontiguousarray(arr[k], dtype=np.float32).reshape(-1)
-                out.append(self._step(frame, int(tt[k])))
-        ev = concat_events(out)
-        self._events += len(ev)
-        return ev
-
-    def _step(self, frame: np.ndarray, t1: int) -> np.ndarray:
-        s = self._state
-        pp = self._pix
+        flat, tt = self._check(frames, t_us)
+        if flat.shape[0] == 0:
+            return empty_events()
+        start = 0
         if self._t_prev is None:
-            K.init_pixels(frame, t1, self._prm, self._key, pp.cpos, pp.leak_rate, pp.noise_rate, pp.ref_offset,
+            s, pp = self._state, self._pix
+            t1 = int(tt[0])
+            K.init_pixels(flat[0], t1, self._prm, self._key, pp.cpos, pp.leak_rate, pp.noise_rate, pp.ref_offset,
                           s["i_prev"], s["x_prev"], s["lpf"], s["ref"], s["t_ref"], s["drift"], s["refr_until"],
                           s["noise_next"], s["noise_count"], s["ev_count"])
             self._t_prev = t1
             self._frames += 1
-            return empty_events()
-        t0 = self._t_prev
-        self._block_start[:] = self._block_lo
+            start = 1
+        out = []
+        threads = self._thread_count()
+        for k in range(start, flat.shape[0], _MAX_FRAMES_PER_CALL):
+            part = flat[k:k + _MAX_FRAMES_PER_CALL]
+            times = np.empty(part.shape[0] + 1, np.int64)
+            times[0] = self._t_prev
+            times[1:] = tt[k:k + part.shape[0]]
+            out.append(self._run(part, times, threads))
+            self._t_prev = int(times[-1])
+            self._frames += part.shape[0]
+        ev = out[0] if len(out) == 1 else concat_events(out) if out else empty_events()
+        self._events += len(ev)
+        return ev
+
+    def _run(self, frames: np.ndarray, times: np.ndarray, threads: int) -> np.ndarray:
+        """Advance all pixels through ``frames`` (m x n_pixels; ``times`` m + 1) and gather the events."""
+        s = self._state
+        pp = self._pix
+        m = frames.shape[0]
+        nb = len(self._block_lo)
+        self._block_frame[:] = 0
+        self._block_n[:] = 0
         self._phase[:] = 0
-        parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        frame_end = np.zeros((nb, m), np.int64)
+
+        def work(blocks: np.ndarray) -> None:
+            K.run_blocks(blocks, frames, times, self._prm, self._key, pp.cpos, pp.cneg, pp.leak_rate,
+                         pp.noise_rate, pp.p_on, pp.flags, s["i_prev"], s["x_prev"], s["lpf"], s["ref"],
+                         s["t_ref"], s["drift"], s["refr_until"], s["noise_next"], s["noise_count"], s["ev_count"],
+                         self._block_lo, self._block_hi, self._block_frame, self._block_start, self._phase,
+                         self._cap, self._buf_t, self._buf_pix, self._buf_p, self._block_n, frame_end,
+                         self._s_x1, self._s_lb, self._s_ok)
+
+        todo = np.arange(nb, dtype=np.int64)
         while True:
-            self._block_n[:] = 0
-            K.step_frame(frame, t0, t1, self._prm, self._key, pp.cpos, pp.cneg, pp.leak_rate, pp.noise_rate,
-                         pp.p_on, pp.flags, s["i_prev"], s["x_prev"], s["lpf"], s["ref"], s["t_ref"], s["drift"],
-                         s["refr_until"], s["noise_next"], s["noise_count"], s["ev_count"],
-                         self._block_lo, self._block_start, self._block_hi, self._phase, self._cap,
-                         self._buf_t, self._buf_pix,
-                         self._buf_p, self._block_n, self._s_x1, self._s_lb, self._s_ok)
-            done = bool(np.all(self._block_start == self._block_hi))
-            if done and not parts:
-                out = np.empty(int(self._block_n.sum()), EVENT_DTYPE)
-                K.gather_sorted(self._buf_t, self._buf_pix, self._buf_p, self._block_n, self._cap, t0, t1,
-                                self.width, self.width * self.height, out)
+            _parallel(work, todo, threads)
+            todo = np.flatnonzero(self._block_frame < m).astype(np.int64)
+            if not len(todo):
                 break
-            # a block's buffer filled up: keep what was written, grow the buffers, resume the rest
-            idx = np.concatenate([np.arange(b * self._cap, b * self._cap + n)
-                                  for b, n in enumerate(self._block_n.tolist())])
-            parts.append((self._buf_t[idx].copy(), self._buf_pix[idx].copy(), self._buf_p[idx].copy()))
-            if done:
-                t = np.concatenate([q[0] for q in parts])
-                pix = np.concatenate([q[1] for q in parts])
-                pol = np.concatenate([q[2] for q in parts])
-                order = np.lexsort((pix, t))  # stable: ties keep the generation order
-                out = np.empty(len(t), EVENT_DTYPE)
-                out["t"] = t[order]
-                out["x"] = pix[order] % self.width
-                out["y"] = pix[order] // self.width
-                out["p"] = pol[order]
-                break
-            self._grow(self._cap * 2)
-        self._t_prev = t1
-        self._frames += 1
+            self._grow(self._cap * 2)  # a block's buffer filled up: grow, resume the blocks that stopped
+        if int(self._block_n.max()) * 2 > self._cap:
+            self._grow(self._cap * 2)  # room for the next chunks without resuming
+        per_frame = np.diff(frame_end, axis=1, prepend=0).sum(axis=0)
+        offsets = np.zeros(m + 1, np.int64)
+        np.cumsum(per_frame, out=offsets[1:])
+        out = np.empty(int(offsets[-1]), EVENT_DTYPE)
+        npix = self.width * self.height
+
+        def gather(ks: np.ndarray) -> None:
+            K.gather_frames(int(ks[0]), int(ks[-1]) + 1, self._buf_t, self._buf_pix, self._buf_p, self._cap,
+                            frame_end, times, offsets, self.width, npix, out)
+
+        _parallel(gather, np.arange(m, dtype=np.int64), threads if len(out) > 65536 else 1, contiguous=True)
         return out
+
+
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+
+
+def _parallel(fn: Callable[[np.ndarray], None], items: np.ndarray, threads: int, contiguous: bool = False) -> None:
+    """Run ``fn`` on groups of ``items`` in ``threads`` threads (the kernels release the GIL).
+
+    One thread: a single call in the caller's thread. Otherwise about four groups per thread, handed out
+    as threads become free, so a thread slowed down by another process does not hold the others back.
+    ``contiguous`` makes each group a contiguous range (for the gather, which takes ranges).
+    """
+    threads = max(1, min(int(threads), len(items)))
+    if threads == 1:
+        fn(items)
+        return
+    key = (os.getpid(), threads)  # a forked worker does not inherit the parent's threads
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(threads, thread_name_prefix="panoscan-sim")
+    n_groups = min(len(items), 4 * threads)
+    if contiguous:
+        groups = np.array_split(items, n_groups)
+    else:  # interleaved: neighbouring blocks (often alike in cost) go to different groups
+        groups = [items[g::n_groups] for g in range(n_groups)]
+    for f in [_POOLS[key].submit(fn, g) for g in groups if len(g)]:
+        f.result()
 
 
 def simulate(frames: np.ndarray, times_us: np.ndarray, config: SimulatorConfig | None = None, seed: int = 0, *,

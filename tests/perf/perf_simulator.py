@@ -3,16 +3,20 @@
 The scene is a 1/f-like random texture (log contrast scaled to a mean log gradient of 0.04 per pixel)
 panning by 0.5 px per frame at 1 kHz (bilinear shift), rendered before timing; a run of N frames goes
 back and forth over the pre-rendered frames (a velocity reversal at each end). Frames are fed in chunks
-of 50 as the generation pipeline does. Memory: the peak of numpy allocations during the run
-(tracemalloc), beyond the pre-rendered frames.
+of 50 as the generation pipeline does. For each size (346x260, 640x480) and thread count (1 and 2, or
+``--threads``) it runs the ``noisy`` and ``clean`` presets and ``--randomized`` draws of
+``SimulatorConfig.randomized`` (the generator's per-scene parameters, threshold diversity), printing
+frames/s, events/s and, for one thread, the CPU-time rate (frames per CPU second: what a single-threaded
+worker achieves when the machine is not shared). Memory: the peak of numpy allocations during a short
+run (tracemalloc), beyond the pre-rendered frames.
 
 When ``V2E_ROOT`` points at a v2e checkout, v2e's ``EventEmulator`` runs on the same frames (x 255, v2e's
 DN units; cpu; torch threads = numba threads) with the matching preset, and the script prints the speed
 ratio and compares the event counts of ``clean``. v2e's GUI/IO-only imports (screeninfo, easygui,
 engineering_notation, dv_processing) are stubbed when missing.
 
-Usage: ``.venv/bin/python tests/perf/perf_simulator.py [--frames N] [--threads T]``
-(defaults: 4000 frames at 346x260, 1500 at 640x480, numba's thread count).
+Usage: ``.venv/bin/python tests/perf/perf_simulator.py [--frames N346 N640] [--threads T ...] [--randomized K]``
+(defaults: 4000 frames at 346x260, 1500 at 640x480, threads 1 and 2, 3 randomized draws).
 """
 
 from __future__ import annotations
@@ -68,11 +72,13 @@ def run_ours(frames: np.ndarray, idx: np.ndarray, cfg: SimulatorConfig, threads:
     sim.feed(frames[idx[:CHUNK]], t[:CHUNK])  # warm-up (kernels loaded/compiled, buffers sized)
     n_ev = 0
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for i in range(CHUNK, len(idx), CHUNK):
         n_ev += len(sim.feed(frames[idx[i:i + CHUNK]], t[i:i + CHUNK]))
     dt = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     nf = len(idx) - CHUNK
-    out = {"fps": nf / dt, "ev_per_s": n_ev / dt, "events": n_ev, "frames": nf}
+    out = {"fps": nf / dt, "cpu_fps": nf / cpu, "ev_per_s": n_ev / dt, "events": n_ev, "frames": nf}
     if memory:  # a separate short run: tracemalloc slows everything down
         tracemalloc.start()
         base = tracemalloc.get_traced_memory()[0]
@@ -141,30 +147,40 @@ def v2e_subprocess(root: str, n: int, preset: str, threads: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, nargs=2, default=(4000, 1500), metavar=("N346", "N640"))
-    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--threads", type=int, nargs="+", default=None, help="thread counts (default: 1 2)")
+    ap.add_argument("--randomized", type=int, default=3, metavar="K", help="randomized configs per size")
     ap.add_argument("--v2e-frames", type=int, default=300)
     ap.add_argument("--v2e-worker", metavar="PRESET", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.v2e_worker:
         frames = panning_frames(346, 260, 400)
         print(json.dumps(run_v2e(os.environ["V2E_ROOT"], frames, sequence(frames, args.v2e_frames),
-                                 args.v2e_worker, args.threads)))
+                                 args.v2e_worker, args.threads[0] if args.threads else None)))
         return
     import numba
 
-    threads = args.threads or numba.get_num_threads()
-    print(f"simulator benchmark: noisy preset, panning texture 0.5 px/frame at 1 kHz, chunks of {CHUNK}, "
-          f"{threads} numba thread(s), {os.cpu_count()} CPUs (other processes may contend)")
+    thread_counts = args.threads or [1, 2]
+    thread_counts = [min(n, numba.config.NUMBA_NUM_THREADS) for n in thread_counts]
+    print(f"simulator benchmark: panning texture 0.5 px/frame at 1 kHz, chunks of {CHUNK}, threads {thread_counts}, "
+          f"{os.cpu_count()} CPUs (other processes may contend: wall-clock rates are then low, CPU-time rates less so)")
+    rng = np.random.default_rng(2024)
+    rand = [SimulatorConfig.randomized(rng) for _ in range(args.randomized)]
+    configs = [("noisy", SimulatorConfig.preset("noisy")), ("clean", SimulatorConfig.preset("clean"))]
+    configs += [(f"randomized#{k} (C {c.pos_threshold:.2f}, {c.cutoff_hz:.0f} Hz, refr {c.refractory_us:.0f} us)", c)
+                for k, c in enumerate(rand)]
     targets = {(346, 260): 2000.0, (640, 480): 500.0}
-    ours_fps = {}
     for (w, h), n in zip(targets, args.frames):
         frames = panning_frames(w, h, min(n, 400))
         idx = sequence(frames, n)
-        r = run_ours(frames, idx, SimulatorConfig.preset("noisy"), args.threads)
-        ours_fps[(w, h)] = r["fps"]
-        print(f"  {w}x{h}: {r['fps']:8.0f} frames/s (target >= {targets[(w, h)]:.0f}), "
-              f"{r['ev_per_s'] / 1e6:6.2f} M events/s, {r['events'] / r['frames']:.0f} events/frame, "
-              f"peak extra memory {r['peak_mb']:.1f} MiB")
+        print(f"  {w}x{h} ({n} frames; target for noisy with 2 threads >= {targets[(w, h)]:.0f} frames/s):")
+        for name, cfg in configs:
+            for th in thread_counts:
+                short = idx[: n if name in ("noisy", "clean") else max(2 * CHUNK, n // 2)]
+                r = run_ours(frames, short, cfg, th, memory=(th == thread_counts[0] and name == "noisy"))
+                cpu = f", {r['cpu_fps']:7.0f} frames/CPU-s" if th == 1 else ""
+                mem = f", peak extra memory {r['peak_mb']:.1f} MiB" if "peak_mb" in r else ""
+                print(f"    {name:44s} {th} thread(s): {r['fps']:7.0f} frames/s{cpu}, {r['ev_per_s'] / 1e6:6.2f} M events/s, "
+                      f"{r['events'] / r['frames']:6.0f} events/frame{mem}")
     root = os.environ.get("V2E_ROOT")
     if not root:
         print("v2e comparison skipped (set V2E_ROOT to a v2e checkout)")
@@ -173,10 +189,12 @@ def main() -> None:
     frames = panning_frames(w, h, 400)
     idx = sequence(frames, args.v2e_frames)
     for preset in ("noisy", "clean"):
-        ours = run_ours(frames, idx, SimulatorConfig.preset(preset), args.threads, memory=False)
-        theirs = v2e_subprocess(root, args.v2e_frames, preset, threads)
-        print(f"  v2e {preset} {w}x{h}: {theirs['fps']:.0f} frames/s, {theirs['ev_per_s'] / 1e6:.2f} M events/s; "
-              f"ours {ours['fps']:.0f} frames/s: ratio {ours['fps'] / theirs['fps']:.1f}x")
+        for th in thread_counts:
+            ours = run_ours(frames, idx, SimulatorConfig.preset(preset), th, memory=False)
+            theirs = v2e_subprocess(root, args.v2e_frames, preset, th)
+            print(f"  v2e {preset} {w}x{h}, {th} thread(s): {theirs['fps']:.0f} frames/s, "
+                  f"{theirs['ev_per_s'] / 1e6:.2f} M events/s; ours {ours['fps']:.0f} frames/s: "
+                  f"ratio {ours['fps'] / theirs['fps']:.1f}x")
     # event counts of `clean` over the same frames (all of them, including the warm-up chunk)
     t = np.arange(len(idx), dtype=np.int64) * 1000
     clean = SimulatorConfig.preset("clean")
@@ -184,7 +202,7 @@ def main() -> None:
     for name, cfg in (("ours (random initial reference)", clean),
                       ("ours (reference = first frame, like v2e)",
                        dataclasses.replace(clean, random_initial_reference=False))):
-        sim = EventSimulator(w, h, cfg, seed=1, num_threads=args.threads)
+        sim = EventSimulator(w, h, cfg, seed=1, num_threads=thread_counts[-1])
         counts[name] = len(sim.feed(frames[idx], t))
     counts["v2e"] = theirs["events"]  # the clean run above, on the same frames
     ref = counts["v2e"]
