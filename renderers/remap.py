@@ -231,9 +231,31 @@ def _coords_row(bx_, by_, bz_, p0, w, r00, r01, r02, r10, r11, r12, r20, r21, r2
         ca[col] = c
 
 
-@numba.njit(parallel=True, fastmath=False, cache=True)
-def _render_kernel(pyr, offs, hs, ws, kmax, nk, bear, ell, lvl0, lfrac, thr, R, h, w, out):  # pragma: no cover
-    """out[t, p] = rip-map sample of the panorama in the direction R[t] @ bear[p]."""
+@numba.njit(inline="always", fastmath=True, cache=True)
+def _sample_h(pyr, off, H, a, b):  # pragma: no cover - compiled
+    """:func:`_sample` of a latitude level itself (no longitude reduction: W = 2 H), the same arithmetic."""
+    return _sample(pyr, off, H, 2 * H, a, b)
+
+
+@numba.njit(fastmath=True, cache=True)
+def _plain_row(pyr, o0, h0, o1, h1, frac, ua, va, out):  # pragma: no cover - compiled
+    """A row without longitude reductions: two latitude levels, blended by ``frac`` (0: the first alone)."""
+    for col in range(ua.shape[0]):
+        a = ua[col]
+        b = va[col]
+        v0 = _sample_h(pyr, o0[col], h0[col], a, b)
+        v1 = _sample_h(pyr, o1[col], h1[col], a, b)
+        out[col] = v0 + frac[col] * (v1 - v0)
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _render_kernel(pyr, offs, hs, ws, kmax, nk, bear, ell, lvl0, lfrac, thr, lev, plain_rows, R, h, w, out):  # pragma: no cover
+    """out[t, p] = rip-map sample of the panorama in the direction R[t] @ bear[p].
+
+    ``lev`` holds, per pixel, the offsets and heights of its two latitude levels (``lvl0`` and the next):
+    a row where no pixel needs a longitude reduction (the common case away from the poles) takes a
+    straight two-sample loop (when ``plain_rows``); the others the general one. Both give the same values.
+    """
     T = R.shape[0]
     n = T * h
     nblk = (n + _ROWS_PER_TASK - 1) // _ROWS_PER_TASK
@@ -247,6 +269,15 @@ def _render_kernel(pyr, offs, hs, ws, kmax, nk, bear, ell, lvl0, lfrac, thr, R, 
             p0 = row * w
             _coords_row(bear[0], bear[1], bear[2], p0, w, R[t, 0, 0], R[t, 0, 1], R[t, 0, 2], R[t, 1, 0],
                         R[t, 1, 1], R[t, 1, 2], R[t, 2, 0], R[t, 2, 1], R[t, 2, 2], ua, va, ca)
+            plain = plain_rows
+            for col in range(w if plain_rows else 0):
+                if ca[col] < thr[p0 + col]:
+                    plain = False
+                    break
+            if plain:
+                _plain_row(pyr, lev[0, p0:p0 + w], lev[1, p0:p0 + w], lev[2, p0:p0 + w], lev[3, p0:p0 + w],
+                           lfrac[p0:p0 + w], ua, va, out[t, p0:p0 + w])
+                continue
             for col in range(w):
                 p = p0 + col
                 a = ua[col]
@@ -289,6 +320,8 @@ class RemapRenderer:
             raise PanoScanError(f"remap threads must be >= 0, got {self.config.threads}")
         self._pyramids: dict[int, tuple[Any, int, tuple[Any, ...]]] = {}
         self._tables: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
+        self._lev_cache: dict[tuple[Any, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._plain_rows = True  # the two-sample loop for rows without longitude reductions (tests turn it off)
 
     # ------------------------------------------------------------------------------------------ caches
     @staticmethod
@@ -359,6 +392,19 @@ class RemapRenderer:
         self._tables[key] = table
         return table
 
+    def _levels(self, l0: np.ndarray, offs: np.ndarray, hs: np.ndarray, nk: int) -> np.ndarray:
+        """Per pixel: offset and height of its latitude level and of the next one (4 x n_pixels int64)."""
+        key = (id(l0), offs.tobytes(), hs.tobytes(), nk)
+        hit = self._lev_cache.get(key)
+        if hit is not None and hit[0] is l0:
+            return hit[1]
+        l1 = np.minimum(l0 + 1, len(hs) - 1)
+        lev = np.stack([offs[l0 * nk], hs[l0], offs[l1 * nk], hs[l1]]).astype(np.int64)
+        if len(self._lev_cache) >= 8:
+            self._lev_cache.pop(next(iter(self._lev_cache)))
+        self._lev_cache[key] = (l0, lev)
+        return lev
+
     # ------------------------------------------------------------------------------------------ render
     def render(self, panorama: np.ndarray, camera: Any, rotations: np.ndarray) -> np.ndarray:
         """Render one frame per rotation.
@@ -379,6 +425,7 @@ class RemapRenderer:
         source = panorama if pano is panorama else getattr(panorama, "luminance", panorama)
         flat, offs, hs, ws, kmax, nk = self._pyramid(source, pano)
         bear, ell, l0, frac, thr = self._table(camera, pano.shape[0], len(hs))
+        lev = self._levels(l0, offs, hs, nk)
         h, w = camera.height, camera.width
         out = np.empty((len(R), h * w), dtype=np.float32)
         if len(R) == 0:
@@ -387,7 +434,7 @@ class RemapRenderer:
         if self.config.threads:
             numba.set_num_threads(min(self.config.threads, numba.config.NUMBA_NUM_THREADS))
         try:
-            _render_kernel(flat, offs, hs, ws, kmax, nk, bear, ell, l0, frac, thr, R, h, w, out)
+            _render_kernel(flat, offs, hs, ws, kmax, nk, bear, ell, l0, frac, thr, lev, self._plain_rows, R, h, w, out)
         finally:
             if self.config.threads:
                 numba.set_num_threads(previous)

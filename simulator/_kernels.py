@@ -149,7 +149,7 @@ _ROUND = 6755399441055744.0  # 1.5 * 2^52: adding it rounds to an integer, kept 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _exp_neg(a):
-    """``e^-a`` for ``a >= 0`` (relative error < 3e-16; 0 beyond a = 708); branch-free, vectorisable.
+    """``e^-a`` for ``a > -708`` (relative error < 3e-16; e^-708 beyond a = 708); branch-free, vectorisable.
 
     ``-a = k ln 2 + r`` with |r| <= ln(2) / 2; ``e^r`` by its Taylor series to r^12; ``2^k`` built from
     the bits of ``k`` (rounded by adding 1.5 * 2^52).
@@ -175,6 +175,63 @@ def _exp_neg(a):
     return p * scale
 
 
+
+
+_SQRT2_BITS = np.int64(0x3FF6A09E667F3BCD)
+_MANT64 = np.int64(0x000FFFFFFFFFFFFF)
+_ONE64 = np.int64(0x3FF0000000000000)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _log_u(u):
+    """Natural log of ``u`` in [2^-1022, 1] (the draws of :func:`uniform01`); relative error < 1e-15.
+
+    The per-event draws (noise intervals, leak jitter) use it instead of libm's log, which is a call LLVM
+    cannot schedule around. ``u = m 2^e`` with m in [sqrt(1/2), sqrt(2)); ``log m = 2 atanh(z)``,
+    ``z = (m - 1) / (m + 1)`` (|z| < 0.172), by its series to z^23.
+    """
+    b = _f64_bits(u)
+    mb = (b & _MANT64) | _ONE64
+    big = np.int64(1) if mb > _SQRT2_BITS else np.int64(0)
+    mb = mb - (big << np.int64(52))
+    e = float((b >> np.int64(52)) - np.int64(1023) + big)
+    m = _bits_f64(mb)
+    z = (m - 1.0) / (m + 1.0)
+    z2 = z * z
+    q = 1.0 / 23.0
+    q = q * z2 + 1.0 / 21.0
+    q = q * z2 + 1.0 / 19.0
+    q = q * z2 + 1.0 / 17.0
+    q = q * z2 + 1.0 / 15.0
+    q = q * z2 + 1.0 / 13.0
+    q = q * z2 + 1.0 / 11.0
+    q = q * z2 + 1.0 / 9.0
+    q = q * z2 + 1.0 / 7.0
+    q = q * z2 + 1.0 / 5.0
+    q = q * z2 + 1.0 / 3.0
+    return e * _LN2_HI + (e * _LN2_LO + 2.0 * z * (1.0 + z2 * q))
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _cos_2pi(u):
+    """``cos(2 pi u)`` for ``u`` in [0, 1] (absolute error < 1e-15): folded to [0, pi/2], series to t^20."""
+    y = u if u <= 0.5 else 1.0 - u  # cos is symmetric about u = 0.5: y in [0, 0.5]
+    neg = y > 0.25
+    y = 0.5 - y if neg else y  # cos(2 pi y) = -cos(2 pi (0.5 - y)): y in [0, 0.25]
+    t = 2.0 * math.pi * y
+    t2 = t * t
+    c = -1.0 / 2432902008176640000.0
+    c = c * t2 + 1.0 / 6402373705728000.0
+    c = c * t2 - 1.0 / 20922789888000.0
+    c = c * t2 + 1.0 / 87178291200.0
+    c = c * t2 - 1.0 / 479001600.0
+    c = c * t2 + 1.0 / 3628800.0
+    c = c * t2 - 1.0 / 40320.0
+    c = c * t2 + 1.0 / 720.0
+    c = c * t2 - 1.0 / 24.0
+    c = c * t2 + 0.5
+    c = 1.0 - t2 * c
+    return -c if neg else c
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -225,8 +282,8 @@ def _leak_drift(key, p, ec, leak_rate, thr, jitter):
     if jitter > 0.0:
         u1 = uniform01(key, p, ec, _S_LEAK_A)
         u2 = uniform01(key, p, ec, _S_LEAK_B)
-        z = math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
-        d = d / math.exp(jitter * z - 0.5 * jitter * jitter)
+        z = math.sqrt(-2.0 * _log_u(u1)) * _cos_2pi(u2)  # Box-Muller
+        d = d * _exp_neg(jitter * z - 0.5 * jitter * jitter)
     return d
 
 
@@ -277,7 +334,7 @@ def init_pixels(frame, t0_us, prm, key, cpos, leak_rate, noise_rate, ref_offset,
         noise_count[p] = 0
         r = noise_rate[p]
         if r > 0.0:
-            noise_next[p] = t0_us - math.log(uniform01(key, p, 0, _S_NOISE_EXP)) / r * 1e6
+            noise_next[p] = t0_us - _log_u(uniform01(key, p, 0, _S_NOISE_EXP)) / r * 1e6
         else:
             noise_next[p] = _INF
         ev_count[p] = 0
@@ -794,7 +851,7 @@ def _walk_pixel(p, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_r
                 break
             if is_noise:
                 nc += 1
-                tn = te - math.log(uniform01(key, p, nc, _S_NOISE_EXP)) / r_max
+                tn = te - _log_u(uniform01(key, p, nc, _S_NOISE_EXP)) / r_max
                 if pend:
                     continue  # inside the refractory period: dropped
                 if not hot:  # thinning: keep with probability rate(I(te)) / max rate
@@ -898,7 +955,7 @@ def _passes(fr, t0_us, t1_us, prm, cpos, cneg, i_prev, x_prev, lpf, ref, t_ref, 
 def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
                i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
                block_lo, block_hi, block_frame, block_start, phase, cap, buf_t, buf_pix, buf_p, block_n,
-               frame_end, s_x1, s_lb, s_ok):
+               frame_end, s_x1, s_lb, s_ok, s_idx):
     """Advance the pixel blocks ``blocks`` through the frames of a chunk (``frames`` T x n_pixels).
 
     Frame ``k`` covers the interval ``(times[k], times[k + 1]]``. A block is a contiguous range of pixels
@@ -912,7 +969,7 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
 
     Per frame a block first runs the vectorised passes (the new signal of every pixel into the scratch
     ``s_*``, committed for the pixels without events) and sets ``phase[b] = 1``; then it walks the other
-    pixels from ``block_start[b]``, appending their events to ``buf_*[b * cap + block_n[b] ...]``, and
+    pixels from ``block_start[b]`` (listed in ``s_idx`` first), appending their events to ``buf_*[b * cap + block_n[b] ...]``, and
     records ``frame_end[b, k] = block_n[b]``. Blocks start at frame ``block_frame[b]``. A block whose buffer
     fills up stops before the pixel that did not fit (``block_frame[b]`` the frame, ``block_start[b]`` the
     pixel, its state untouched); a second call (larger buffers) resumes there.
@@ -936,21 +993,22 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
                         s_lb[lo:hi], s_ok[lo:hi])
                 phase[b] = 1
                 block_start[b] = lo
-            p = block_start[b]
-            while p < hi:
-                if s_ok[p]:
-                    p += 1
-                    continue
+            # the pixels to walk, in increasing order, gathered without a branch per pixel
+            nw = lo
+            for q in range(block_start[b], hi):
+                s_idx[nw] = q
+                nw += 1 - s_ok[q]
+            for j in range(lo, nw):
+                p = s_idx[j]
                 m = _walk_pixel(p, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
                                 i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count,
                                 ev_count, s_x1, n, cap, base, buf_t, buf_pix, buf_p)
                 if m < 0:
                     full = True
+                    block_start[b] = p
                     break
                 n = m
-                p += 1
             if full:
-                block_start[b] = p
                 break
             frame_end[b, k] = n
             phase[b] = 0

@@ -83,6 +83,7 @@ class EventSimulator:
         self._s_x1 = np.empty(npix, np.float64)  # scratch of the vectorised passes
         self._s_lb = np.empty(npix, np.float64)
         self._s_ok = np.empty(npix, np.uint8)
+        self._s_idx = np.empty(npix, np.int32)  # the pixels a block walks
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -193,7 +194,7 @@ class EventSimulator:
 
         return int(numba.get_num_threads())
 
-    def _check(self, frames: Any, t_us: Any) -> tuple[np.ndarray, np.ndarray]:
+    def _check(self, frames: Any, t_us: Any, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
         arr = np.asarray(frames)
         single = arr.ndim == 2
         if single:
@@ -224,7 +225,7 @@ class EventSimulator:
         npix = self.width * self.height
         flat = np.ascontiguousarray(arr, dtype=np.float32).reshape(arr.shape[0], npix)
         if np.issubdtype(arr.dtype, np.floating):
-            bad = K.first_nonfinite(flat.reshape(-1)) if flat.size else -1
+            bad = _first_nonfinite(flat.reshape(-1), threads)
             if bad >= 0:  # values that overflow float32 are reported on the input too
                 k, pix = divmod(int(bad), npix)
                 y, x = divmod(pix, self.width)
@@ -248,7 +249,8 @@ class EventSimulator:
             PanoScanError: wrong shape, a NaN/Inf value, or timestamps that do not increase. Nothing of the
                 chunk is processed then.
         """
-        flat, tt = self._check(frames, t_us)
+        threads = self._thread_count()
+        flat, tt = self._check(frames, t_us, threads)
         if flat.shape[0] == 0:
             return empty_events()
         start = 0
@@ -262,7 +264,6 @@ class EventSimulator:
             self._frames += 1
             start = 1
         out = []
-        threads = self._thread_count()
         for k in range(start, flat.shape[0], _MAX_FRAMES_PER_CALL):
             part = flat[k:k + _MAX_FRAMES_PER_CALL]
             times = np.empty(part.shape[0] + 1, np.int64)
@@ -292,7 +293,7 @@ class EventSimulator:
                          s["t_ref"], s["drift"], s["refr_until"], s["noise_next"], s["noise_count"], s["ev_count"],
                          self._block_lo, self._block_hi, self._block_frame, self._block_start, self._phase,
                          self._cap, self._buf_t, self._buf_pix, self._buf_p, self._block_n, frame_end,
-                         self._s_x1, self._s_lb, self._s_ok)
+                         self._s_x1, self._s_lb, self._s_ok, self._s_idx)
 
         todo = np.arange(nb, dtype=np.int64)
         while True:
@@ -341,6 +342,24 @@ def _parallel(fn: Callable[[np.ndarray], None], items: np.ndarray, threads: int,
         groups = [items[g::n_groups] for g in range(n_groups)]
     for f in [_POOLS[key].submit(fn, g) for g in groups if len(g)]:
         f.result()
+
+
+def _first_nonfinite(values: np.ndarray, threads: int) -> int:
+    """Index of the first NaN or Inf of the float32 vector ``values`` (-1: none), in ``threads`` threads."""
+    if values.size < (1 << 20) or threads <= 1:
+        return int(K.first_nonfinite(values)) if values.size else -1
+    n_parts = 4 * threads
+    edges = np.linspace(0, values.size, n_parts + 1).astype(np.int64)
+    found = np.full(n_parts, -1, np.int64)
+
+    def scan(parts: np.ndarray) -> None:
+        for k in parts.tolist():
+            i = int(K.first_nonfinite(values[edges[k]:edges[k + 1]]))
+            found[k] = -1 if i < 0 else i + int(edges[k])
+
+    _parallel(scan, np.arange(n_parts, dtype=np.int64), threads, contiguous=True)
+    hits = found[found >= 0]
+    return int(hits.min()) if len(hits) else -1
 
 
 def simulate(frames: np.ndarray, times_us: np.ndarray, config: SimulatorConfig | None = None, seed: int = 0, *,

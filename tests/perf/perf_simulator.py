@@ -3,7 +3,8 @@
 The scene is a 1/f-like random texture (log contrast scaled to a mean log gradient of 0.04 per pixel)
 panning by 0.5 px per frame at 1 kHz (bilinear shift), rendered before timing; a run of N frames goes
 back and forth over the pre-rendered frames (a velocity reversal at each end). Frames are fed in chunks
-of 50 as the generation pipeline does. For each size (346x260, 640x480) and thread count (1 and 2, or
+of 50 as the generation pipeline does; only the simulator calls are timed (``feed``, and v2e's
+``generate_events``), not the copying of the input frames out of the pre-rendered stack. For each size (346x260, 640x480) and thread count (1 and 2, or
 ``--threads``) it runs the ``noisy`` and ``clean`` presets and ``--randomized`` draws of
 ``SimulatorConfig.randomized`` (the generator's per-scene parameters, threshold diversity), printing
 frames/s, events/s and, for one thread, the CPU-time rate (frames per CPU second: what a single-threaded
@@ -71,12 +72,14 @@ def run_ours(frames: np.ndarray, idx: np.ndarray, cfg: SimulatorConfig, threads:
     sim = EventSimulator(w, h, cfg, seed=1, num_threads=threads)
     sim.feed(frames[idx[:CHUNK]], t[:CHUNK])  # warm-up (kernels loaded/compiled, buffers sized)
     n_ev = 0
-    t0 = time.perf_counter()
-    c0 = time.process_time()
+    dt = cpu = 0.0
     for i in range(CHUNK, len(idx), CHUNK):
-        n_ev += len(sim.feed(frames[idx[i:i + CHUNK]], t[i:i + CHUNK]))
-    dt = time.perf_counter() - t0
-    cpu = time.process_time() - c0
+        chunk = frames[idx[i:i + CHUNK]]  # input preparation, not timed (as for v2e)
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        n_ev += len(sim.feed(chunk, t[i:i + CHUNK]))
+        dt += time.perf_counter() - t0
+        cpu += time.process_time() - c0
     nf = len(idx) - CHUNK
     out = {"fps": nf / dt, "cpu_fps": nf / cpu, "ev_per_s": n_ev / dt, "events": n_ev, "frames": nf}
     if memory:  # a separate short run: tracemalloc slows everything down
@@ -126,11 +129,13 @@ def run_v2e(root: str, frames: np.ndarray, idx: np.ndarray, preset: str, threads
     dn = [frames[i] * 255.0 for i in idx[:1]]
     emu.generate_events(dn[0], 0.0)
     n_ev = 0
-    t0 = time.perf_counter()
+    dt = 0.0
     for k in range(1, len(idx)):
-        ev = emu.generate_events(frames[idx[k]] * 255.0, k * 1e-3)
+        frame = frames[idx[k]] * 255.0  # input preparation, not timed (as for ours)
+        t0 = time.perf_counter()
+        ev = emu.generate_events(frame, k * 1e-3)
+        dt += time.perf_counter() - t0
         n_ev += 0 if ev is None else len(ev)
-    dt = time.perf_counter() - t0
     return {"fps": (len(idx) - 1) / dt, "ev_per_s": n_ev / dt, "events": n_ev, "frames": len(idx) - 1}
 
 

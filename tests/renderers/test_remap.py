@@ -175,6 +175,18 @@ def test_deterministic_no_mutation_and_batching(rotations, rng):
     np.testing.assert_allclose(r.render(pano, cam, rotations[:1]), 0.25, atol=1e-6)
 
 
+def test_plain_row_loop_equals_the_general_one(rng):
+    # pitches from the equator to past 60 deg: some rows take the two-sample loop, some need longitude
+    # reductions, some have both kinds of pixels; the fast loop must not change a single value
+    pano = rng.random((256, 512)).astype(np.float32)
+    cam = Camera.preset("davis346").with_size(96, 72)
+    R = so3_exp(np.stack([np.linspace(0.0, -1.2, 9), np.linspace(0.0, 2.0, 9), np.zeros(9)], 1))
+    fast = RemapRenderer()
+    general = RemapRenderer()
+    general._plain_rows = False
+    np.testing.assert_array_equal(fast.render(pano, cam, R), general.render(pano, cam, R))
+
+
 def test_bad_inputs(rotations):
     cam = Camera.pinhole(16, 12, 60.0)
     r = RemapRenderer()

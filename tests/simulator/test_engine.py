@@ -138,6 +138,21 @@ def test_randomized_draws_inside_the_ranges():
         RandomizationRanges(cutoff_hz=(900.0, 30.0))
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_first_bad_value_of_a_large_chunk_is_reported(threads):
+    # >= 2^20 values: the check runs in parts (one per thread group); the earliest bad value must win
+    sim = EventSimulator(128, 64, SimulatorConfig.preset("clean"), num_threads=threads)
+    chunk = np.full((160, 64, 128), 0.5, np.float32)
+    chunk[150, 1, 2] = np.nan  # in a late part
+    chunk[97, 60, 100] = np.inf  # the first one, in an earlier part
+    with pytest.raises(PanoScanError, match=r"Inf at frame 97 .*y=60, x=100"):
+        sim.feed(chunk, np.arange(160) * 1000)
+    chunk[97, 60, 100] = 0.5
+    with pytest.raises(PanoScanError, match=r"NaN at frame 150 .*y=1, x=2"):
+        sim.feed(chunk, np.arange(160) * 1000)
+    assert sim.frames_fed == 0
+
+
 def test_bad_frames_and_times_get_clear_errors():
     sim = EventSimulator(8, 6, SimulatorConfig.preset("clean"))
     f = np.full((6, 8), 0.5, np.float32)
