@@ -7,7 +7,8 @@ of 50 as the generation pipeline does; only the simulator calls are timed (``fee
 ``generate_events``), not the copying of the input frames out of the pre-rendered stack. For each size (346x260, 640x480) and thread count (1 and 2, or
 ``--threads``) it runs the ``noisy`` and ``clean`` presets and ``--randomized`` draws of
 ``SimulatorConfig.randomized`` (the generator's per-scene parameters, threshold diversity), printing
-frames/s, events/s and, for one thread, the CPU-time rate (frames per CPU second: what a single-threaded
+frames/s (the best of ``--repeat`` runs, and their median: this machine is shared, so single
+runs vary by 10-20 %), events/s and, for one thread, the CPU-time rate (frames per CPU second: what a single-threaded
 worker achieves when the machine is not shared). Memory: the peak of numpy allocations during a short
 run (tracemalloc), beyond the pre-rendered frames.
 
@@ -66,22 +67,28 @@ def sequence(frames: np.ndarray, n: int) -> np.ndarray:
 
 
 def run_ours(frames: np.ndarray, idx: np.ndarray, cfg: SimulatorConfig, threads: int | None,
-             memory: bool = True) -> dict:
+             memory: bool = True, repeat: int = 1) -> dict:
+    """Feed the frames ``idx`` in chunks; the best of ``repeat`` runs (fresh simulators) and their median."""
     h, w = frames.shape[1:]
     t = np.arange(len(idx), dtype=np.int64) * 1000
-    sim = EventSimulator(w, h, cfg, seed=1, num_threads=threads)
-    sim.feed(frames[idx[:CHUNK]], t[:CHUNK])  # warm-up (kernels loaded/compiled, buffers sized)
-    n_ev = 0
-    dt = cpu = 0.0
-    for i in range(CHUNK, len(idx), CHUNK):
-        chunk = frames[idx[i:i + CHUNK]]  # input preparation, not timed (as for v2e)
-        t0 = time.perf_counter()
-        c0 = time.process_time()
-        n_ev += len(sim.feed(chunk, t[i:i + CHUNK]))
-        dt += time.perf_counter() - t0
-        cpu += time.process_time() - c0
+    runs = []
+    for _ in range(max(1, repeat)):
+        sim = EventSimulator(w, h, cfg, seed=1, num_threads=threads)
+        sim.feed(frames[idx[:CHUNK]], t[:CHUNK])  # warm-up (kernels loaded/compiled, buffers sized)
+        n_ev = 0
+        dt = cpu = 0.0
+        for i in range(CHUNK, len(idx), CHUNK):
+            chunk = frames[idx[i:i + CHUNK]]  # input preparation, not timed (as for v2e)
+            t0 = time.perf_counter()
+            c0 = time.process_time()
+            n_ev += len(sim.feed(chunk, t[i:i + CHUNK]))
+            dt += time.perf_counter() - t0
+            cpu += time.process_time() - c0
+        runs.append((dt, cpu))
+    dt, cpu = min(runs)
     nf = len(idx) - CHUNK
-    out = {"fps": nf / dt, "cpu_fps": nf / cpu, "ev_per_s": n_ev / dt, "events": n_ev, "frames": nf}
+    out = {"fps": nf / dt, "cpu_fps": nf / cpu, "ev_per_s": n_ev / dt, "events": n_ev, "frames": nf,
+           "fps_median": nf / float(np.median([r[0] for r in runs])), "repeat": len(runs)}
     if memory:  # a separate short run: tracemalloc slows everything down
         tracemalloc.start()
         base = tracemalloc.get_traced_memory()[0]
@@ -110,7 +117,9 @@ def _stub_v2e_imports() -> None:
             sys.modules[name] = mod
 
 
-def run_v2e(root: str, frames: np.ndarray, idx: np.ndarray, preset: str, threads: int | None) -> dict:
+def run_v2e(root: str, frames: np.ndarray, idx: np.ndarray, preset: str, threads: int | None,
+            repeat: int = 1) -> dict:
+    """v2e's EventEmulator on the same frames: the best of ``repeat`` runs (fresh emulators) and their median."""
     _stub_v2e_imports()
     sys.path.insert(0, root)
     import torch
@@ -118,31 +127,36 @@ def run_v2e(root: str, frames: np.ndarray, idx: np.ndarray, preset: str, threads
 
     if threads:
         torch.set_num_threads(threads)
-    p = SimulatorConfig.preset(preset)
-    emu = EventEmulator(pos_thres=p.pos_threshold, neg_thres=p.neg_threshold, sigma_thres=p.threshold_sigma,
-                        cutoff_hz=p.cutoff_hz, leak_rate_hz=p.leak_rate_hz, refractory_period_s=p.refractory_us * 1e-6,
-                        shot_noise_rate_hz=p.shot_noise_rate_hz, leak_jitter_fraction=p.leak_jitter,
-                        noise_rate_cov_decades=p.leak_rate_spread_decades, seed=1, device="cpu")
     import logging
 
     logging.getLogger("v2ecore").setLevel(logging.ERROR)
-    dn = [frames[i] * 255.0 for i in idx[:1]]
-    emu.generate_events(dn[0], 0.0)
-    n_ev = 0
-    dt = 0.0
-    for k in range(1, len(idx)):
-        frame = frames[idx[k]] * 255.0  # input preparation, not timed (as for ours)
-        t0 = time.perf_counter()
-        ev = emu.generate_events(frame, k * 1e-3)
-        dt += time.perf_counter() - t0
-        n_ev += 0 if ev is None else len(ev)
-    return {"fps": (len(idx) - 1) / dt, "ev_per_s": n_ev / dt, "events": n_ev, "frames": len(idx) - 1}
+    p = SimulatorConfig.preset(preset)
+    runs = []
+    for _ in range(max(1, repeat)):
+        emu = EventEmulator(pos_thres=p.pos_threshold, neg_thres=p.neg_threshold, sigma_thres=p.threshold_sigma,
+                            cutoff_hz=p.cutoff_hz, leak_rate_hz=p.leak_rate_hz,
+                            refractory_period_s=p.refractory_us * 1e-6, shot_noise_rate_hz=p.shot_noise_rate_hz,
+                            leak_jitter_fraction=p.leak_jitter, noise_rate_cov_decades=p.leak_rate_spread_decades,
+                            seed=1, device="cpu")
+        emu.generate_events(frames[idx[0]] * 255.0, 0.0)
+        n_ev = 0
+        dt = 0.0
+        for k in range(1, len(idx)):
+            frame = frames[idx[k]] * 255.0  # input preparation, not timed (as for ours)
+            t0 = time.perf_counter()
+            ev = emu.generate_events(frame, k * 1e-3)
+            dt += time.perf_counter() - t0
+            n_ev += 0 if ev is None else len(ev)
+        runs.append(dt)
+    dt = min(runs)
+    return {"fps": (len(idx) - 1) / dt, "ev_per_s": n_ev / dt, "events": n_ev, "frames": len(idx) - 1,
+            "fps_median": (len(idx) - 1) / float(np.median(runs)), "repeat": len(runs)}
 
 
-def v2e_subprocess(root: str, n: int, preset: str, threads: int) -> dict:
+def v2e_subprocess(root: str, n: int, preset: str, threads: int, repeat: int) -> dict:
     """v2e in its own process (its torch thread pool must not compete with numba's)."""
     cmd = [sys.executable, os.path.abspath(__file__), "--v2e-worker", preset, "--v2e-frames", str(n),
-           "--threads", str(threads)]
+           "--threads", str(threads), "--repeat", str(repeat)]
     res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "V2E_ROOT": root})
     if res.returncode != 0:
         raise SystemExit(f"v2e run failed:\n{res.stderr[-3000:]}")
@@ -155,12 +169,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, nargs="+", default=None, help="thread counts (default: 1 2)")
     ap.add_argument("--randomized", type=int, default=3, metavar="K", help="randomized configs per size")
     ap.add_argument("--v2e-frames", type=int, default=300)
+    ap.add_argument("--repeat", type=int, default=3, help="runs per measurement: the best is reported, and the median")
     ap.add_argument("--v2e-worker", metavar="PRESET", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.v2e_worker:
         frames = panning_frames(346, 260, 400)
         print(json.dumps(run_v2e(os.environ["V2E_ROOT"], frames, sequence(frames, args.v2e_frames),
-                                 args.v2e_worker, args.threads[0] if args.threads else None)))
+                                 args.v2e_worker, args.threads[0] if args.threads else None, args.repeat)))
         return
     import numba
 
@@ -181,10 +196,12 @@ def main() -> None:
         for name, cfg in configs:
             for th in thread_counts:
                 short = idx[: n if name in ("noisy", "clean") else max(2 * CHUNK, n // 2)]
-                r = run_ours(frames, short, cfg, th, memory=(th == thread_counts[0] and name == "noisy"))
+                r = run_ours(frames, short, cfg, th, memory=(th == thread_counts[0] and name == "noisy"),
+                             repeat=args.repeat)
                 cpu = f", {r['cpu_fps']:7.0f} frames/CPU-s" if th == 1 else ""
                 mem = f", peak extra memory {r['peak_mb']:.1f} MiB" if "peak_mb" in r else ""
-                print(f"    {name:44s} {th} thread(s): {r['fps']:7.0f} frames/s{cpu}, {r['ev_per_s'] / 1e6:6.2f} M events/s, "
+                print(f"    {name:44s} {th} thread(s): {r['fps']:7.0f} frames/s (median {r['fps_median']:5.0f}){cpu}, "
+                      f"{r['ev_per_s'] / 1e6:6.2f} M events/s, "
                       f"{r['events'] / r['frames']:6.0f} events/frame{mem}")
     root = os.environ.get("V2E_ROOT")
     if not root:
@@ -195,11 +212,12 @@ def main() -> None:
     idx = sequence(frames, args.v2e_frames)
     for preset in ("noisy", "clean"):
         for th in thread_counts:
-            ours = run_ours(frames, idx, SimulatorConfig.preset(preset), th, memory=False)
-            theirs = v2e_subprocess(root, args.v2e_frames, preset, th)
-            print(f"  v2e {preset} {w}x{h}, {th} thread(s): {theirs['fps']:.0f} frames/s, "
-                  f"{theirs['ev_per_s'] / 1e6:.2f} M events/s; ours {ours['fps']:.0f} frames/s: "
-                  f"ratio {ours['fps'] / theirs['fps']:.1f}x")
+            ours = run_ours(frames, idx, SimulatorConfig.preset(preset), th, memory=False, repeat=args.repeat)
+            theirs = v2e_subprocess(root, args.v2e_frames, preset, th, args.repeat)
+            print(f"  v2e {preset} {w}x{h}, {th} thread(s): {theirs['fps']:.0f} frames/s (median "
+                  f"{theirs['fps_median']:.0f}), {theirs['ev_per_s'] / 1e6:.2f} M events/s; ours {ours['fps']:.0f} "
+                  f"frames/s (median {ours['fps_median']:.0f}): ratio {ours['fps'] / theirs['fps']:.1f}x (of the "
+                  f"medians {ours['fps_median'] / theirs['fps_median']:.1f}x)")
     # event counts of `clean` over the same frames (all of them, including the warm-up chunk)
     t = np.arange(len(idx), dtype=np.int64) * 1000
     clean = SimulatorConfig.preset("clean")
