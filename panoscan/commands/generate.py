@@ -15,13 +15,16 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 
 from panoscan.commands._out import emit, say, table
+from panoscan.execution import limit_threads, worker_threads
 
 NAME = "generate"
 HELP = "generate a PanoScan dataset (resumable, deterministic, parallel, Dask)"
@@ -150,12 +153,14 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
 
     from panoscan.generate import iter_expected_frames, make_scene
 
-    with tempfile.TemporaryDirectory(prefix="panoscan-dryrun-") as tmp:
+    k = executor.parallelism
+    threads = worker_threads(k) if k > 1 else None  # what each of k local tasks gets (None: all of them)
+    with tempfile.TemporaryDirectory(prefix="panoscan-dryrun-") as tmp, _threads_limited(threads):
         full = next(iter_expected_frames(cfg, [0]))
         n_a = max(2, min(full, 240))
         n_b = max(1, n_a // 2)
         t0 = time.perf_counter()
-        rec_b = make_scene(cfg, 0, tmp, max_frames=n_b)
+        rec_b = make_scene(cfg, 0, tmp, max_frames=n_b)  # makes the panorama (kept for the second cut)
         rec_a = make_scene(cfg, 0, tmp, max_frames=n_a)
         calib_s = time.perf_counter() - t0
     per_frame_keys = ("render", "simulate", "write")
@@ -165,7 +170,10 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
 
     df = max(rec_a["frames"] - rec_b["frames"], 1)
     s_frame = max((frame_cost(rec_a) - frame_cost(rec_b)) / df, frame_cost(rec_a) / rec_a["frames"] * 0.5)
-    s_fixed = sum(v for k, v in rec_a["timings"].items() if k not in per_frame_keys and k != "setup")
+    # per-scene stages from the second cut, but the panorama's cost from the first (the second reuses it)
+    fixed = {name: v for name, v in rec_a["timings"].items() if name not in per_frame_keys and name != "setup"}
+    fixed["source"] = max(rec_a["timings"].get("source", 0.0), rec_b["timings"].get("source", 0.0))
+    s_fixed = sum(fixed.values())
     b_frame = max((rec_a["bytes"] - rec_b["bytes"]) / df, 0.0)
     b_fixed = max(rec_a["bytes"] - b_frame * rec_a["frames"], 0.0)
     sample = sorted(set(np.linspace(0, cfg.n - 1, num=min(cfg.n, 64)).astype(int).tolist()))
@@ -173,25 +181,54 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
     mean_frames = float(frames.mean())
     per_scene_s = s_fixed + s_frame * mean_frames
     per_scene_b = b_fixed + b_frame * mean_frames
-    k = executor.parallelism
     total_s = per_scene_s * cfg.n / k
     data = {
         "n": cfg.n, "parallel_tasks": k, "calibration_seconds": calib_s,
         "frames_per_scene_mean": mean_frames, "seconds_per_frame": s_frame, "fixed_seconds_per_scene": s_fixed,
         "seconds_per_scene": per_scene_s, "bytes_per_scene": per_scene_b,
         "estimated_seconds": total_s, "estimated_bytes": per_scene_b * cfg.n,
-        "calibration_stages": rec_a["timings"],
+        "calibration_stages": rec_a["timings"], "calibration_stages_first": rec_b["timings"],
+        "calibration_threads": threads or _current_threads(),
+        "source_seconds_per_scene": fixed["source"],
     }
+    where = (f"calibrated in this process with the {threads} thread(s) each of the {k} tasks gets here; tasks "
+             "running at once also share memory bandwidth, so treat it as a lower bound") if threads else (
+             "calibrated with all of this machine's threads in one process" + (
+                 "; parallel tasks share cores, so treat it as a lower bound" if k > 1 else ""))
     text = "\n".join([
         f"calibrated on scene 0 ({rec_b['frames']} and {rec_a['frames']} of its {full} frames) in {calib_s:.1f} s",
-        f"per scene: {mean_frames:.0f} frames x {s_frame * 1e3:.2f} ms + {s_fixed:.2f} s fixed = "
-        f"{per_scene_s:.1f} s of one process, {_size(per_scene_b)}",
+        f"per scene: {mean_frames:.0f} frames x {s_frame * 1e3:.2f} ms + {s_fixed:.2f} s fixed (panorama "
+        f"{fixed['source']:.2f} s) = {per_scene_s:.1f} s of one task, {_size(per_scene_b)}",
         f"estimate for {cfg.n} scenes on {k} parallel task(s): {_duration(total_s)}, "
-        f"{_size(per_scene_b * cfg.n)} (calibrated with all of this machine's threads in one process; "
-        "parallel tasks share cores, so treat it as a lower bound)",
+        f"{_size(per_scene_b * cfg.n)} ({where})",
     ])
     emit(args, data, text)
     return 0
+
+
+def _current_threads() -> int:
+    import numba
+
+    return int(numba.get_num_threads())
+
+
+@contextlib.contextmanager
+def _threads_limited(n: int | None) -> Iterator[None]:
+    """Run the block with the numeric libraries limited to ``n`` threads (None: unchanged), then restore."""
+    if n is None:
+        yield
+        return
+    import cv2
+
+    before = (_current_threads(), cv2.getNumThreads())
+    limit_threads(n)
+    try:
+        yield
+    finally:
+        import numba
+
+        numba.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
 
 
 def _duration(seconds: float) -> str:

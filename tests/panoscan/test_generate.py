@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import h5py
+import numba
 import numpy as np
 import pytest
 
@@ -297,6 +298,18 @@ def test_dry_run_estimates_and_writes_nothing(tmp_path, capsys):
     assert est["estimated_seconds"] == pytest.approx(est["seconds_per_scene"] * 100 / 2)
     assert 150 < est["frames_per_scene_mean"] < 400  # 1 s scans at >= 200 frames/s
     assert not out.exists() or not list(out.rglob("*.h5"))
+    # the panorama is made once per scene: its cost is part of the fixed cost (the second cut reuses it)
+    assert 0 < est["source_seconds_per_scene"] <= est["fixed_seconds_per_scene"]
+    assert est["source_seconds_per_scene"] >= est["calibration_stages_first"]["source"]
+    assert est["calibration_stages_first"]["source"] > est["calibration_stages"]["source"]  # reused
+    # calibrated at the thread share of one of the 2 tasks, and the caller's thread count is restored
+    from panoscan.execution import worker_threads
+
+    threads_before = numba.get_num_threads()
+    assert est["calibration_threads"] == worker_threads(2)
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "100", "--dry-run", "--quiet",
+                 "--workers", str(4 * (os.cpu_count() or 1))]) == 0
+    assert numba.get_num_threads() == threads_before
 
 
 def test_profile_prints_stage_table(tmp_path, capsys):
