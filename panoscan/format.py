@@ -64,6 +64,9 @@ COMPRESSION_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "none": {"x": {}, "y": {}, "t": {}, "p": {}},
 }
 _SMALL = {"shuffle": True, "compression": "gzip", "compression_opts": 4}
+# Every chunked dataset is created with an explicit fillvalue=0: HDF5 then initialises each chunk it
+# allocates, so the part of a partial (last or edge) chunk beyond the extent holds zeros, not whatever the
+# process's memory held - which made whole files differ now and then between processes (content equal).
 
 #: Attributes the writer sets itself (provenance); set_attrs may not override them.
 _RESERVED = ("schema_version", "panoscan_version", "git_hash", "created", "versions", "machine", "_json_attrs")
@@ -245,7 +248,7 @@ class SceneWriter:
             ev.attrs["t_unit"] = "us"
             self._ds = {}
             for k, dt in _EVENT_DTYPES.items():
-                self._ds[k] = ev.create_dataset(k, shape=(0,), maxshape=(None,), dtype=dt,
+                self._ds[k] = ev.create_dataset(k, shape=(0,), maxshape=(None,), dtype=dt, fillvalue=0,
                                                 chunks=(self.chunk_events,), **COMPRESSION_PRESETS[compression][k])
         except BaseException:
             self.abort()
@@ -393,8 +396,8 @@ class SceneWriter:
             raise PanoScanError(f"{self.path}: trajectory q must be unit quaternions (|norm - 1| up to {err:.3g}, "
                                 f"allowed {_QUAT_TOL})")
         g = self._f.create_group("trajectory")
-        g.create_dataset("t", data=t.astype(np.int64), chunks=True, **_SMALL)
-        g.create_dataset("q", data=qq, chunks=True, **_SMALL)
+        g.create_dataset("t", data=t.astype(np.int64), chunks=True, fillvalue=0, **_SMALL)
+        g.create_dataset("q", data=qq, chunks=True, fillvalue=0, **_SMALL)
 
     def write_calibration(self, camera: Any) -> None:
         """Write the camera (a :class:`panoscan.geometry.Camera`) as attributes of ``/calibration``.
@@ -441,13 +444,13 @@ class SceneWriter:
             raise PanoScanError(f"{self.path}: y_white must be a positive number, got {y_white}")
         g = self._f.create_group("gt")
         g.attrs["y_white"] = y_white
-        g.create_dataset("luma", data=lu.astype(np.float32), chunks=True, **_SMALL)
-        g.create_dataset("mask", data=mk.astype(np.uint8), chunks=True, **_SMALL)
+        g.create_dataset("luma", data=lu.astype(np.float32), chunks=True, fillvalue=0, **_SMALL)
+        g.create_dataset("mask", data=mk.astype(np.uint8), chunks=True, fillvalue=0, **_SMALL)
         if linear is not None:
             li = np.asarray(linear)
             if li.shape != lu.shape or li.dtype.kind != "f" or not np.all(np.isfinite(li)) or li.min() < 0:
                 raise PanoScanError(f"{self.path}: gt linear must be finite floats >= 0 of shape {lu.shape}")
-            g.create_dataset("linear", data=li.astype(np.float32), chunks=True, **_SMALL)
+            g.create_dataset("linear", data=li.astype(np.float32), chunks=True, fillvalue=0, **_SMALL)
 
     def append_frames(self, frames: np.ndarray, t_us: np.ndarray) -> None:
         """Append rendered frames [T, height, width] (linear, float) at times t_us [T] (increasing).
@@ -474,9 +477,9 @@ class SceneWriter:
         if "frames" not in self._f:
             self._f.create_dataset("frames", shape=(0, self.height, self.width), dtype=np.float32,
                                    maxshape=(None, self.height, self.width), chunks=(1, self.height, self.width),
-                                   **_GZIP1)
+                                   fillvalue=0, **_GZIP1)
             self._f.create_dataset("frames_t", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(4096,),
-                                   **_SMALL)
+                                   fillvalue=0, **_SMALL)
         dsf, dst = self._f["frames"], self._f["frames_t"]
         prev = int(dst[-1]) if dst.shape[0] else None
         if np.any(np.diff(t) <= 0) or (prev is not None and int(t[0]) <= prev):
@@ -516,7 +519,7 @@ class SceneWriter:
             self._flush()
             ms = self._ms.finish()
             self._f["events"].create_dataset("ms_to_idx", data=ms, chunks=(max(1, min(len(ms), 1 << 16)),),
-                                             maxshape=(None,), **_SMALL)
+                                             maxshape=(None,), fillvalue=0, **_SMALL)
             attrs = dict(self._attrs)
             # the machine is not part of a scene: a scene is the same whichever node of a cluster made it
             attrs.update({k: v for k, v in provenance().items() if k != "machine"})

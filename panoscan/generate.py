@@ -510,6 +510,18 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
     finally:
         if bar is not None:
             bar.close()
+        # a scene renamed into place whose record never came back (Ctrl-C or a dying worker between the
+        # rename and the end of its task): adopt it now, so that the manifest lists every complete file
+        for index in todo:
+            sid = scene_id(index)
+            path = out / "scenes" / f"{sid}.h5"
+            if records.get(sid, {}).get("status") != "complete" and path.exists():
+                rec = _adopt(path, cfg, index, None)
+                if rec is not None:
+                    records[sid] = rec
+                    failed.pop(sid, None)
+                    if sid not in done:
+                        done.append(sid)
         history[-1]["finished"] = provenance()["created"]
         history[-1]["seconds"] = time.perf_counter() - started
         final = snapshot()

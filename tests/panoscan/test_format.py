@@ -100,6 +100,21 @@ def test_round_trip_fields_and_metadata(scene_file, events):
     assert validate(scene_file) == []
 
 
+def test_every_chunked_dataset_has_a_fill_value(scene_file):
+    # a user-defined fill value makes HDF5 initialise the chunks it allocates: without it the unused part
+    # of a partial chunk holds stale process memory, and whole files differ between otherwise equal runs
+    seen = []
+
+    def check(name, obj):
+        if isinstance(obj, h5py.Dataset) and obj.chunks is not None:
+            seen.append(name)
+            assert obj.id.get_create_plist().fill_value_defined() == h5py.h5d.FILL_VALUE_USER_DEFINED, name
+
+    with h5py.File(scene_file, "r") as f:
+        f.visititems(check)
+    assert {"events/t", "events/ms_to_idx", "trajectory/q", "gt/luma", "frames", "frames_t"} <= set(seen)
+
+
 def test_iter_events_and_read_field(scene_file, events):
     with Scene(scene_file) as sc:
         parts = list(sc.iter_events(9_999))
