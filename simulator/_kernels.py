@@ -288,19 +288,29 @@ def _leak_drift(key, p, ec, leak_rate, thr, jitter):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _phi_series(a):
+    """``(1 - e^-a) / a`` by its Taylor series to a^9 (error < 3e-11 for 0 <= a < 0.5; Horner, vectorisable).
+
+    The one place of the series: the vectorised passes and the walk must evaluate it operation for
+    operation alike (inlined, it takes each caller's fast-math flags).
+    """
+    phi = 1.0 / 3628800.0
+    phi = phi * -a + 1.0 / 362880.0
+    phi = phi * -a + 1.0 / 40320.0
+    phi = phi * -a + 1.0 / 5040.0
+    phi = phi * -a + 1.0 / 720.0
+    phi = phi * -a + 1.0 / 120.0
+    phi = phi * -a + 1.0 / 24.0
+    phi = phi * -a + 1.0 / 6.0
+    phi = phi * -a + 0.5
+    return phi * -a + 1.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _filter_coeffs(a):
     """``(e^-a, (1 - e^-a) / a)`` for ``a >= 0``; a series below 0.5 (error < 3e-11), :func:`_exp_neg` above."""
     if a < 0.5:
-        phi = 1.0 / 3628800.0
-        phi = phi * -a + 1.0 / 362880.0
-        phi = phi * -a + 1.0 / 40320.0
-        phi = phi * -a + 1.0 / 5040.0
-        phi = phi * -a + 1.0 / 720.0
-        phi = phi * -a + 1.0 / 120.0
-        phi = phi * -a + 1.0 / 24.0
-        phi = phi * -a + 1.0 / 6.0
-        phi = phi * -a + 0.5
-        phi = phi * -a + 1.0
+        phi = _phi_series(a)
         return 1.0 - a * phi, phi
     e = _exp_neg(a)
     return e, (1.0 - e) / a
@@ -375,16 +385,7 @@ def _pass_filter(frame, scale, knee, a_max, frac, i_prev, x_prev, lpf, s_x1, s_l
         bwh = (ih + knee) * inv
         bwh = bwh if bwh < 1.0 else 1.0
         a = a_max * bw
-        phi = 1.0 / 3628800.0
-        phi = phi * -a + 1.0 / 362880.0
-        phi = phi * -a + 1.0 / 40320.0
-        phi = phi * -a + 1.0 / 5040.0
-        phi = phi * -a + 1.0 / 720.0
-        phi = phi * -a + 1.0 / 120.0
-        phi = phi * -a + 1.0 / 24.0
-        phi = phi * -a + 1.0 / 6.0
-        phi = phi * -a + 0.5
-        phi = phi * -a + 1.0
+        phi = _phi_series(a)
         e = 1.0 - a * phi
         lb = x1 - (x1 - x0) * phi + (float(lpf[q]) - x0) * e
         s_lb[q] = lb if (a_max * bwh <= frac and a < 0.5) else np.nan
@@ -452,16 +453,7 @@ def _seg(j, use_exp, nsegf, a1, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh,
         bw = bw0 + bws * (j + 0.5)
         bw = bw if bw < 1.0 else 1.0
         a = hw * bw
-    phi = 1.0 / 3628800.0
-    phi = phi * -a + 1.0 / 362880.0
-    phi = phi * -a + 1.0 / 40320.0
-    phi = phi * -a + 1.0 / 5040.0
-    phi = phi * -a + 1.0 / 720.0
-    phi = phi * -a + 1.0 / 120.0
-    phi = phi * -a + 1.0 / 24.0
-    phi = phi * -a + 1.0 / 6.0
-    phi = phi * -a + 0.5
-    phi = phi * -a + 1.0
+    phi = _phi_series(a)
     e = 1.0 - a * phi
     small = a < 0.5
     if use_exp:
@@ -560,16 +552,7 @@ def _single_tile(frame, scale, knee, a_max, frac, t1f, i_prev, x_prev, lpf, s_x1
         bwh = (ih + knee) * inv
         bwh = bwh if bwh < 1.0 else 1.0
         a = a_max * bw
-        phi = 1.0 / 3628800.0
-        phi = phi * -a + 1.0 / 362880.0
-        phi = phi * -a + 1.0 / 40320.0
-        phi = phi * -a + 1.0 / 5040.0
-        phi = phi * -a + 1.0 / 720.0
-        phi = phi * -a + 1.0 / 120.0
-        phi = phi * -a + 1.0 / 24.0
-        phi = phi * -a + 1.0 / 6.0
-        phi = phi * -a + 0.5
-        phi = phi * -a + 1.0
+        phi = _phi_series(a)
         e = 1.0 - a * phi
         lb = x1 - (x1 - x0) * phi + (float(lpf[q]) - x0) * e
         rf = float(ref[q]) - drift[q] * ((t1f - t_ref[q]) * 1e-6)
