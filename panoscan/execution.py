@@ -7,6 +7,7 @@ failure record by the task function itself, so a pool only breaks when a worker 
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -14,7 +15,8 @@ from typing import Any
 
 from panoscan.errors import MissingDependencyError, PanoScanError
 
-__all__ = ["Executor", "WorkerDied", "run_tasks", "worker_threads", "limit_threads"]
+__all__ = ["Executor", "WorkerDied", "run_tasks", "worker_threads", "limit_threads", "threads_limited",
+           "current_threads"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,28 @@ def limit_threads(n: int) -> None:
         cv2.setNumThreads(n)
     except ImportError:  # pragma: no cover
         pass
+
+
+def current_threads() -> int:
+    """The numba thread count of this thread (what the simulator and the remap renderer use)."""
+    import numba
+
+    return int(numba.get_num_threads())
+
+
+@contextlib.contextmanager
+def threads_limited(n: int) -> Iterator[None]:
+    """Run the block with the numeric libraries limited to ``n`` threads (:func:`limit_threads`), then restore."""
+    import cv2
+    import numba
+
+    before = (current_threads(), cv2.getNumThreads())
+    limit_threads(n)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
 
 
 def _init_worker(n_threads: int) -> None:

@@ -64,9 +64,6 @@ COMPRESSION_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "none": {"x": {}, "y": {}, "t": {}, "p": {}},
 }
 _SMALL = {"shuffle": True, "compression": "gzip", "compression_opts": 4}
-# Every chunked dataset is created with an explicit fillvalue=0: HDF5 then initialises each chunk it
-# allocates, so the part of a partial (last or edge) chunk beyond the extent holds zeros, not whatever the
-# process's memory held - which made whole files differ now and then between processes (content equal).
 
 #: Attributes the writer sets itself (provenance); set_attrs may not override them.
 _RESERVED = ("schema_version", "panoscan_version", "git_hash", "created", "versions", "machine", "_json_attrs")
@@ -137,6 +134,16 @@ def _encode_attr(key: str, value: Any) -> tuple[Any, bool]:
             raise PanoScanError(f"scene attribute {key!r} is not JSON-serialisable: {exc}") from None
     raise PanoScanError(f"scene attribute {key!r} has type {type(value).__name__}; "
                         "expected str, int, float, bool, None, list or dict")
+
+
+def _create(parent: Any, name: str, **kwargs: Any) -> Any:
+    """``parent.create_dataset(name, **kwargs)`` with an explicit fill value of 0.
+
+    HDF5 then initialises each chunk it allocates, so the part of a partial (last or edge) chunk beyond
+    the extent holds zeros, not whatever the process's memory held - which made whole files differ now and
+    then between processes with equal content.
+    """
+    return parent.create_dataset(name, fillvalue=0, **kwargs)
 
 
 def _json_default(obj: Any) -> Any:
@@ -248,8 +255,8 @@ class SceneWriter:
             ev.attrs["t_unit"] = "us"
             self._ds = {}
             for k, dt in _EVENT_DTYPES.items():
-                self._ds[k] = ev.create_dataset(k, shape=(0,), maxshape=(None,), dtype=dt, fillvalue=0,
-                                                chunks=(self.chunk_events,), **COMPRESSION_PRESETS[compression][k])
+                self._ds[k] = _create(ev, k, shape=(0,), maxshape=(None,), dtype=dt,
+                                      chunks=(self.chunk_events,), **COMPRESSION_PRESETS[compression][k])
         except BaseException:
             self.abort()
             raise
@@ -396,8 +403,8 @@ class SceneWriter:
             raise PanoScanError(f"{self.path}: trajectory q must be unit quaternions (|norm - 1| up to {err:.3g}, "
                                 f"allowed {_QUAT_TOL})")
         g = self._f.create_group("trajectory")
-        g.create_dataset("t", data=t.astype(np.int64), chunks=True, fillvalue=0, **_SMALL)
-        g.create_dataset("q", data=qq, chunks=True, fillvalue=0, **_SMALL)
+        _create(g, "t", data=t.astype(np.int64), chunks=True, **_SMALL)
+        _create(g, "q", data=qq, chunks=True, **_SMALL)
 
     def write_calibration(self, camera: Any) -> None:
         """Write the camera (a :class:`panoscan.geometry.Camera`) as attributes of ``/calibration``.
@@ -444,13 +451,13 @@ class SceneWriter:
             raise PanoScanError(f"{self.path}: y_white must be a positive number, got {y_white}")
         g = self._f.create_group("gt")
         g.attrs["y_white"] = y_white
-        g.create_dataset("luma", data=lu.astype(np.float32), chunks=True, fillvalue=0, **_SMALL)
-        g.create_dataset("mask", data=mk.astype(np.uint8), chunks=True, fillvalue=0, **_SMALL)
+        _create(g, "luma", data=lu.astype(np.float32), chunks=True, **_SMALL)
+        _create(g, "mask", data=mk.astype(np.uint8), chunks=True, **_SMALL)
         if linear is not None:
             li = np.asarray(linear)
             if li.shape != lu.shape or li.dtype.kind != "f" or not np.all(np.isfinite(li)) or li.min() < 0:
                 raise PanoScanError(f"{self.path}: gt linear must be finite floats >= 0 of shape {lu.shape}")
-            g.create_dataset("linear", data=li.astype(np.float32), chunks=True, fillvalue=0, **_SMALL)
+            _create(g, "linear", data=li.astype(np.float32), chunks=True, **_SMALL)
 
     def append_frames(self, frames: np.ndarray, t_us: np.ndarray) -> None:
         """Append rendered frames [T, height, width] (linear, float) at times t_us [T] (increasing).
@@ -475,11 +482,9 @@ class SceneWriter:
         if t.shape[0] == 0:
             return
         if "frames" not in self._f:
-            self._f.create_dataset("frames", shape=(0, self.height, self.width), dtype=np.float32,
-                                   maxshape=(None, self.height, self.width), chunks=(1, self.height, self.width),
-                                   fillvalue=0, **_GZIP1)
-            self._f.create_dataset("frames_t", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(4096,),
-                                   fillvalue=0, **_SMALL)
+            _create(self._f, "frames", shape=(0, self.height, self.width), dtype=np.float32,
+                    maxshape=(None, self.height, self.width), chunks=(1, self.height, self.width), **_GZIP1)
+            _create(self._f, "frames_t", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(4096,), **_SMALL)
         dsf, dst = self._f["frames"], self._f["frames_t"]
         prev = int(dst[-1]) if dst.shape[0] else None
         if np.any(np.diff(t) <= 0) or (prev is not None and int(t[0]) <= prev):
@@ -518,11 +523,11 @@ class SceneWriter:
 
             self._flush()
             ms = self._ms.finish()
-            self._f["events"].create_dataset("ms_to_idx", data=ms, chunks=(max(1, min(len(ms), 1 << 16)),),
-                                             maxshape=(None,), fillvalue=0, **_SMALL)
+            _create(self._f["events"], "ms_to_idx", data=ms, chunks=(max(1, min(len(ms), 1 << 16)),),
+                    maxshape=(None,), **_SMALL)
             attrs = dict(self._attrs)
             # the machine is not part of a scene: a scene is the same whichever node of a cluster made it
-            attrs.update({k: v for k, v in provenance().items() if k != "machine"})
+            attrs.update(provenance(machine=False))
             json_keys = []
             for k, v in attrs.items():
                 val, is_json = _encode_attr(k, v)

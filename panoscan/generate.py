@@ -217,22 +217,34 @@ class _Stages:
         return now
 
 
+def _source(cfg: GenerateConfig) -> Any:
+    """The config's scene source, opened once per process."""
+    from renderers.sources import open_source
+
+    return _cached(f"source:{cfg.source}:{json.dumps(cfg.source_config, sort_keys=True)}",
+                   lambda: open_source(cfg.source, **cfg.source_config))
+
+
+def _renderer(cfg: GenerateConfig) -> Any:
+    """The config's renderer, created once per process."""
+    from renderers import create as create_renderer
+
+    return _cached(f"renderer:{cfg.renderer}:{json.dumps(cfg.renderer_config, sort_keys=True)}",
+                   lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
+
+
 def preflight(cfg: GenerateConfig) -> None:
     """Resolve every named part of a config (sensor, scan, renderer, source, simulator) before any work.
 
     A typo then fails once, with the known names, instead of once per scene.
     """
     from panoscan.trajectories import sample_scan
-    from renderers import create as create_renderer
-    from renderers.sources import open_source
 
     resolve_sensor(cfg.sensor)
     sample_scan(cfg.scan, np.random.default_rng(0), rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
     simulator_config(cfg, np.random.default_rng(0))
-    _cached(f"renderer:{cfg.renderer}:{json.dumps(cfg.renderer_config, sort_keys=True)}",
-            lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
-    source = _cached(f"source:{cfg.source}:{json.dumps(cfg.source_config, sort_keys=True)}",
-                     lambda: open_source(cfg.source, **cfg.source_config))
+    _renderer(cfg)
+    source = _source(cfg)
     if len(source) == 0:
         raise PanoScanError(f"scene source {cfg.source!r} has no panoramas")
 
@@ -247,10 +259,8 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     from panoscan.format import SceneWriter, file_sha256
     from panoscan.geometry import coverage_mask
     from panoscan.trajectories import sample_scan
-    from renderers import create as create_renderer
     from renderers.gt import gt_luma
     from renderers.sampling import plan_render_times
-    from renderers.sources import open_source
     from simulator import EventSimulator
 
     stages = _Stages()
@@ -258,10 +268,8 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     sid = scene_id(index)
     seeds = scene_seeds(cfg.seed, index)
     split = scene_split(cfg, index)
-    source = _cached(f"source:{cfg.source}:{json.dumps(cfg.source_config, sort_keys=True)}",
-                     lambda: open_source(cfg.source, **cfg.source_config))
-    renderer = _cached(f"renderer:{cfg.renderer}:{json.dumps(cfg.renderer_config, sort_keys=True)}",
-                       lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
+    source = _source(cfg)
+    renderer = _renderer(cfg)
     camera = resolve_sensor(cfg.sensor)
     t0 = stages.add("setup", t0)
 
@@ -520,8 +528,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
                 if rec is not None:
                     records[sid] = rec
                     failed.pop(sid, None)
-                    if sid not in done:
-                        done.append(sid)
+                    done.append(sid)
         history[-1]["finished"] = provenance()["created"]
         history[-1]["seconds"] = time.perf_counter() - started
         final = snapshot()

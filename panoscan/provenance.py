@@ -60,12 +60,13 @@ def utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
 
 
-def provenance() -> dict[str, Any]:
-    """The block every manifest, scene file and result carries."""
-    return {
-        "panoscan_version": __version__,
-        "git_hash": git_hash(),
-        "versions": versions(),
-        "machine": {"node": platform.node(), "platform": platform.platform(), "processor": platform.machine()},
-        "created": utc_now(),
-    }
+def provenance(*, machine: bool = True) -> dict[str, Any]:
+    """The block every manifest, scene file and result carries.
+
+    ``machine=False`` leaves out the machine (a scene file is the same whichever node of a cluster made it).
+    """
+    out: dict[str, Any] = {"panoscan_version": __version__, "git_hash": git_hash(), "versions": versions()}
+    if machine:
+        out["machine"] = {"node": platform.node(), "platform": platform.platform(), "processor": platform.machine()}
+    out["created"] = utc_now()
+    return out

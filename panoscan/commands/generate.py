@@ -21,10 +21,9 @@ import json
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
 
 from panoscan.commands._out import emit, say, table
-from panoscan.execution import limit_threads, worker_threads
+from panoscan.execution import current_threads, threads_limited, worker_threads
 
 NAME = "generate"
 HELP = "generate a PanoScan dataset (resumable, deterministic, parallel, Dask)"
@@ -155,7 +154,8 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
 
     k = executor.parallelism
     threads = worker_threads(k) if k > 1 else None  # what each of k local tasks gets (None: all of them)
-    with tempfile.TemporaryDirectory(prefix="panoscan-dryrun-") as tmp, _threads_limited(threads):
+    limited = threads_limited(threads) if threads else contextlib.nullcontext()
+    with tempfile.TemporaryDirectory(prefix="panoscan-dryrun-") as tmp, limited:
         full = next(iter_expected_frames(cfg, [0]))
         n_a = max(2, min(full, 240))
         n_b = max(1, n_a // 2)
@@ -188,7 +188,7 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
         "seconds_per_scene": per_scene_s, "bytes_per_scene": per_scene_b,
         "estimated_seconds": total_s, "estimated_bytes": per_scene_b * cfg.n,
         "calibration_stages": rec_a["timings"], "calibration_stages_first": rec_b["timings"],
-        "calibration_threads": threads or _current_threads(),
+        "calibration_threads": threads or current_threads(),
         "source_seconds_per_scene": fixed["source"],
     }
     where = (f"calibrated in this process with the {threads} thread(s) each of the {k} tasks gets here; tasks "
@@ -204,31 +204,6 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
     ])
     emit(args, data, text)
     return 0
-
-
-def _current_threads() -> int:
-    import numba
-
-    return int(numba.get_num_threads())
-
-
-@contextlib.contextmanager
-def _threads_limited(n: int | None) -> Iterator[None]:
-    """Run the block with the numeric libraries limited to ``n`` threads (None: unchanged), then restore."""
-    if n is None:
-        yield
-        return
-    import cv2
-
-    before = (_current_threads(), cv2.getNumThreads())
-    limit_threads(n)
-    try:
-        yield
-    finally:
-        import numba
-
-        numba.set_num_threads(before[0])
-        cv2.setNumThreads(before[1])
 
 
 def _duration(seconds: float) -> str:

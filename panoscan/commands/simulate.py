@@ -104,8 +104,13 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray], int | None, float | None]:
     return gen(), n, fps
 
 
+def _image_files(path: Path) -> list[Path]:
+    """The images of a folder input, in the order they become frames."""
+    return sorted(f for f in path.iterdir() if f.suffix.lower() in _IMAGE_EXT)
+
+
 def _folder(path: Path) -> tuple[Iterator[np.ndarray], int, None]:
-    files = sorted(f for f in path.iterdir() if f.suffix.lower() in _IMAGE_EXT)
+    files = _image_files(path)
     if not files:
         raise PanoScanError(f"{path}: no images ({', '.join(_IMAGE_EXT)}) in this folder")
     cv2 = _cv2()
@@ -219,12 +224,10 @@ def run(args: argparse.Namespace) -> int:
             raise PanoScanError(f"--fps must be a positive number, got {fps}")
         times = None
 
-    size = None
-    if args.sensor:
-        from panoscan.geometry import Camera
+    from panoscan.geometry import Camera
 
-        cam = Camera.preset(args.sensor)
-        size = (cam.width, cam.height)
+    cam = Camera.preset(args.sensor) if args.sensor else None
+    size = (cam.width, cam.height) if cam is not None else None
 
     from tqdm import tqdm
 
@@ -284,10 +287,8 @@ def run(args: argparse.Namespace) -> int:
         if times is not None and times.size != k:
             raise PanoScanError(f"{args.timestamps}: {times.size} timestamps for {k} frames")
         if out.suffix.lower() == ".h5":
-            from panoscan.geometry import Camera
-
-            if args.sensor:
-                camera, calib = Camera.preset(args.sensor), f"preset {args.sensor}"
+            if cam is not None:
+                camera, calib = cam, f"preset {args.sensor}"
             else:  # the input carries no optics: a nominal pinhole, said so in the file
                 camera, calib = Camera.pinhole(sim.width, sim.height, NOMINAL_HFOV_DEG), (
                     f"nominal pinhole, {NOMINAL_HFOV_DEG:g} deg horizontal FoV (pass --sensor for a preset)")
@@ -317,15 +318,14 @@ NOMINAL_HFOV_DEG = 60.0
 
 
 def _input_sha256(src: Path) -> str:
-    """sha256 of the input: the file's bytes, or, for a folder, of its sorted file names and bytes."""
+    """sha256 of the input: the file's bytes, or, for a folder, of its images' names and digests (in order)."""
     import hashlib
 
+    from panoscan.format import file_sha256
+
+    if not src.is_dir():
+        return file_sha256(src)
     h = hashlib.sha256()
-    files = sorted(p for p in src.iterdir() if p.is_file()) if src.is_dir() else [src]
-    for f in files:
-        if src.is_dir():
-            h.update(f.name.encode() + b"\0")
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+    for f in _image_files(src):
+        h.update(f.name.encode() + b"\0" + file_sha256(f).encode() + b"\n")
     return h.hexdigest()
