@@ -239,12 +239,10 @@ class Scene:
     def attrs(self) -> dict[str, Any]:
         """The root attributes a method may know: :data:`PUBLIC_ATTRS` (+ :data:`GT_POSE_ATTRS` with GT poses).
 
-        A copy: changing it changes nothing in the file.
+        A copy (the scene file's ``attrs`` is decoded anew at each access): changing it changes nothing.
         """
-        import copy
-
         allowed = PUBLIC_ATTRS + (GT_POSE_ATTRS if self._allow else ())
-        return {k: copy.deepcopy(v) for k, v in self._f.attrs.items() if k in allowed}
+        return {k: v for k, v in self._f.attrs.items() if k in allowed}
 
     @property
     def camera(self) -> Any:

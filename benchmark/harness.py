@@ -66,7 +66,7 @@ from benchmark._worker import peak_rss_mb
 from benchmark.api import Reconstruction, check_requires
 from panoscan import registry
 from panoscan.config import apply_overrides, to_dict
-from panoscan.errors import PanoScanError, UnknownNameError, unknown_name
+from panoscan.errors import PanoScanError, UnknownNameError, did_you_mean, unknown_name
 from panoscan.provenance import provenance
 
 __all__ = ["run_benchmark", "RunResult", "Dataset", "open_dataset", "run_key", "method_key", "metric_specs",
@@ -188,18 +188,22 @@ def metric_specs(names: Sequence[str] | None = None) -> tuple[dict[str, Any], di
     return metrics, specs, unavailable
 
 
+def _key(fields: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _method_fields(method: dict[str, Any]) -> dict[str, Any]:
+    return {"method": method["name"], "version": method["version"], "config": method["config"]}
+
+
 def run_key(method: dict[str, Any], alignment: str, metric_names: Sequence[str]) -> str:
     """The rerun key: a hash of method name, version, configuration, alignment and metric set."""
-    blob = json.dumps({"method": method["name"], "version": method["version"], "config": method["config"],
-                       "alignment": alignment, "metrics": sorted(metric_names)}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return _key({**_method_fields(method), "alignment": alignment, "metrics": sorted(metric_names)})
 
 
 def method_key(method: dict[str, Any]) -> str:
     """The key of a method's output: a hash of its name, version and configuration (not of the scoring)."""
-    blob = json.dumps({"method": method["name"], "version": method["version"], "config": method["config"]},
-                      sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return _key(_method_fields(method))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -559,15 +563,12 @@ def _select_scenes(ds: Dataset, split: str, split_ids: list[str], scene_ids: Seq
     for sid in ids:
         if sid in split_ids:
             continue
-        import difflib
-
         elsewhere = ""
         for other in SPLITS:
             if other != split and (ds.root / "splits" / f"{other}.txt").is_file() and sid in ds.split(other):
                 elsewhere = f"; it is in split {other!r} (use --split {other})"
                 break
-        close = difflib.get_close_matches(sid, split_ids, n=1, cutoff=0.5)
-        hint = f"; did you mean {close[0]!r}?" if close and not elsewhere else ""
+        hint = did_you_mean(sid, split_ids) if not elsewhere else ""
         shown = ", ".join(split_ids[:5]) + (f", ... ({len(split_ids)} in all)" if len(split_ids) > 5 else "")
         raise UnknownNameError(f"scene {sid!r} is not in split {split!r} of {ds.root}{elsewhere}{hint} "
                                f"(its scenes: {shown}; see {ds.root / 'splits' / f'{split}.txt'})")
@@ -699,17 +700,22 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     with tempfile.TemporaryDirectory(prefix="panoscan-bench-") as tmp:
         work = Path(tmp)
         pending: list[_Job] = []
-        for sid in todo:
+
+        def queue(sid: str) -> None:
+            """Queue the method's run on a scene, or record why the scene cannot be run."""
             path = ds.scene_path(sid)
             if not path.is_file():
                 finish(sid, _failure("error", "MissingSceneFile", f"scene file {path} does not exist"))
-                continue
+                return
             try:
                 info = _scene_info(sid, path)
             except Exception as exc:
                 finish(sid, _failure("error", type(exc).__name__, f"{path}: cannot read the scene: {exc}"))
-                continue
+                return
             pending.append(_Job(info=info, work=work))
+
+        for sid in todo:
+            queue(sid)
         running: list[_Job] = []
         try:
             while pending or running or to_rescore:
@@ -723,11 +729,7 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
                         sid, old = to_rescore.pop(0)
                         new = _rescore(sid, old, ds.scene_path(sid), scoring)
                         if new is None:  # the stored reconstruction is unusable: run the method
-                            try:
-                                pending.append(_Job(info=_scene_info(sid, ds.scene_path(sid)), work=work))
-                            except Exception as exc:
-                                finish(sid, _failure("error", type(exc).__name__,
-                                                     f"{ds.scene_path(sid)}: cannot read the scene: {exc}"))
+                            queue(sid)
                         else:
                             finish(sid, new)
                     else:

@@ -76,13 +76,13 @@ def _dataset(folder: Path, checksum: bool) -> tuple[list[Any], int]:
         if not any(p.field == "file" for p in found):
             try:
                 with Scene(path) as sc:
-                    got = sc.attrs.get("scene_id")
-                    got_split = sc.attrs.get("split")
+                    attrs = sc.attrs
+                got, got_split, want_split = attrs.get("scene_id"), attrs.get("split"), rec.get("split")
                 if got is not None and got != sid:
                     problems.append(Problem(str(path), "attrs/scene_id", f"{got!r}, manifest.json says {sid!r}"))
-                if rec.get("split") is not None and got_split != rec.get("split"):
+                if want_split is not None and got_split != want_split:
                     problems.append(Problem(str(path), "attrs/split",
-                                            f"{got_split!r}, manifest.json says {rec.get('split')!r}"))
+                                            f"{got_split!r}, manifest.json says {want_split!r}"))
             except Exception:  # noqa: BLE001 - validate() has reported why the file is unreadable
                 pass
     loose = sorted(scene_dir.glob("*.h5")) if scene_dir.is_dir() else []
