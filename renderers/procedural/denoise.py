@@ -52,7 +52,7 @@ def _atrous_step(irr: np.ndarray, var: np.ndarray, nrm: np.ndarray, pos: np.ndar
     for j in range(w):
         for dj in range(5):
             c = j + (dj - 2) * step
-            cols[j, dj] = c % w if c >= 0 else (c % w + w) % w
+            cols[j, dj] = c % w  # numba's integer % is Python's: never negative
     for i in numba.prange(h):
         rows = np.empty(5, np.int64)
         for di in range(5):

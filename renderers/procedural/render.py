@@ -331,20 +331,17 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
     if not denoise:
         if lighting_scale == 1:
             return _finish(lo["rgb"] + lo["rest"]), used
-        irr = lo["rest"] / np.maximum(lo["albedo"], ALBEDO_FLOOR)
+        irr = _demodulate(lo)
     else:
         from renderers.procedural.denoise import atrous, luminance_variance
 
-        def demod(x: dict) -> np.ndarray:
-            return x["rest"] / np.maximum(x["albedo"], ALBEDO_FLOOR)
-
-        if a is not None and b is not None:
-            ia, ib = demod(a), demod(b)
+        if halves:
+            ia, ib = _demodulate(a), _demodulate(b)
             irr = ia * wa + ib * (1 - wa)
             var = luminance_variance(ia, ib, lo["valid"])
             del ia, ib
         else:
-            irr = demod(lo)
+            irr = _demodulate(lo)
             var = np.full(irr.shape[:2], np.float32(np.mean(irr) ** 2 + 1e-6))
         irr = atrous(irr, var, lo["normal"], lo["position"], lo["guide_albedo"], lo["valid"])
         del var
@@ -353,10 +350,7 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
     if lighting_scale == 1:
         t["render_full"] = 0.0
         t0 = time.perf_counter()
-        irr *= np.maximum(lo["albedo"], ALBEDO_FLOOR)
-        irr[~lo["valid"]] = 0.0
-        rgb = lo["rgb"]
-        rgb += irr
+        rgb = _remodulate(irr, lo)
         t["denoise"] += time.perf_counter() - t0
         return _finish(rgb), used
     from renderers.procedural.denoise import upsample
@@ -375,13 +369,26 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
         t0 = time.perf_counter()
         band = upsample(irr, lo["normal"], lo["position"], lo["guide_albedo"], lo["valid"], hi["normal"],
                         hi["position"], hi["guide_albedo"], hi["valid"], row0=r0, full_height=height)
-        band *= np.maximum(hi["albedo"], ALBEDO_FLOOR)
-        band[~hi["valid"]] = 0.0
-        band += hi["rgb"]
-        out[r0:r0 + rows] = band
+        out[r0:r0 + rows] = _remodulate(band, hi)
         del hi, band
         t["denoise"] += time.perf_counter() - t0
     return _finish(out, copy=False), used
+
+
+def _demodulate(g: dict) -> np.ndarray:
+    """The indirect light of a render divided by its albedo (floored): what the filters work on."""
+    return g["rest"] / np.maximum(g["albedo"], ALBEDO_FLOOR)
+
+
+def _remodulate(irr: np.ndarray, g: dict) -> np.ndarray:
+    """Light back on the surfaces of render ``g``: ``irr`` x albedo (0 on misses) + direct light, in place.
+
+    ``irr`` is the filtered, demodulated indirect light; it is returned.
+    """
+    irr *= np.maximum(g["albedo"], ALBEDO_FLOOR)
+    irr[~g["valid"]] = 0.0
+    irr += g["rgb"]
+    return irr
 
 
 def _finish(rgb: np.ndarray, copy: bool = True) -> np.ndarray:
