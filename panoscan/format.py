@@ -525,6 +525,15 @@ class SceneWriter:
             ms = self._ms.finish()
             _create(self._f["events"], "ms_to_idx", data=ms, chunks=(max(1, min(len(ms), 1 << 16)),),
                     maxshape=(None,), **_SMALL)
+            # HDF5 allocates a chunk's file space when it writes the chunk out of its cache; at close it
+            # does that in an order that depends on the process's HDF5 ids, so the same content landed at
+            # other offsets in a worker than in the main process: write every dataset out now, by name
+            import h5py
+
+            names: list[str] = []
+            self._f.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+            for name in sorted(names):
+                self._f[name].flush()
             attrs = dict(self._attrs)
             # the machine is not part of a scene: a scene is the same whichever node of a cluster made it
             attrs.update(provenance(machine=False))

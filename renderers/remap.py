@@ -16,6 +16,13 @@ longitude level where the columns' true angular pitch, (2 pi / W_L) 2^k cos(lati
 between two). So the view of a panorama near its poles, where columns crowd together, is filtered as well
 as at the equator. The latitude level depends only on the camera and the panorama height (computed once);
 the longitude level needs the pixel's latitude (per frame; a log2 only beyond ~45 deg latitude).
+
+One level for the whole sensor: when the latitude levels of all the sensor's pixels lie within
+``lod_spread`` octaves of each other (most lenses: 0.34 for the dvxplorer preset on a 2048-row panorama),
+every pixel samples one pre-filtered level at their middle, ``(1 - f) L_l + f up(L_l+1)`` (``up``: level
+l + 1 sampled bilinearly at level l's texel centres), instead of blending two per pixel: one bilinear
+sample instead of two, each pixel's filter within half the spread of its own pitch. Wider spreads (fisheye
+lenses) keep the per-pixel blend.
 """
 
 from __future__ import annotations
@@ -42,12 +49,16 @@ class RemapConfig:
         antialias: sample an area-averaged rip-map at the sensor's pixel pitch; off gives plain bilinear
             point samples of the full-resolution panorama.
         lod_bias: added to the pyramid level (positive: blurrier, negative: sharper, more aliasing).
+        lod_spread: when the sensor's latitude levels span at most this many octaves, all pixels sample one
+            pre-filtered level at their middle (one bilinear sample per pixel; see the module notes); 0
+            keeps the per-pixel blend of two levels except where all pixels share one level.
         max_levels: most pyramid levels kept (level 0 is the panorama itself).
         threads: numba threads for a render call; 0 uses numba's current setting.
     """
 
     antialias: bool = True
     lod_bias: float = 0.0
+    lod_spread: float = 0.5
     max_levels: int = 10
     threads: int = 0
 
@@ -129,6 +140,32 @@ def build_pyramid(pano: np.ndarray, max_levels: int) -> list[np.ndarray]:
         h = levels[-1].shape[0] // 2
         levels.append(area_resize(levels[-1], h, 2 * h))
     return levels
+
+
+def n_pyramid_levels(height: int, max_levels: int) -> int:
+    """How many levels :func:`build_pyramid` makes for a panorama of ``height`` rows."""
+    n, h = 1, int(height)
+    while n < max_levels and h >= 4:
+        h //= 2
+        n += 1
+    return n
+
+
+def upsample2(level: np.ndarray) -> np.ndarray:
+    """An h x w level sampled bilinearly at the texel centres of the 2h x 2w level above it.
+
+    A texel centre of the finer level lies a quarter texel from the nearest coarse one, so each output is
+    ``0.75 * near + 0.25 * far`` in each direction, across the pole and the seam as :func:`pad_level` does.
+    """
+    P = pad_level(level)
+    h, w = level.shape
+    rows = np.empty((2 * h, w + 2), dtype=np.float32)
+    rows[0::2] = 0.25 * P[0:h] + 0.75 * P[1:h + 1]
+    rows[1::2] = 0.75 * P[1:h + 1] + 0.25 * P[2:h + 2]
+    out = np.empty((2 * h, 2 * w), dtype=np.float32)
+    out[:, 0::2] = 0.25 * rows[:, 0:w] + 0.75 * rows[:, 1:w + 1]
+    out[:, 1::2] = 0.75 * rows[:, 1:w + 1] + 0.25 * rows[:, 2:w + 2]
+    return out
 
 
 def longitude_levels(level: np.ndarray, max_extra: int) -> list[np.ndarray]:
@@ -248,13 +285,22 @@ def _plain_row(pyr, o0, h0, o1, h1, frac, ua, va, out):  # pragma: no cover - co
         out[col] = v0 + frac[col] * (v1 - v0)
 
 
+@numba.njit(fastmath=True, cache=True)
+def _single_row(pyr, off, H, ua, va, out):  # pragma: no cover - compiled
+    """A row without longitude reductions where every pixel samples latitude level 0 alone."""
+    for col in range(ua.shape[0]):
+        out[col] = _sample_h(pyr, off, H, ua[col], va[col])
+
+
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _render_kernel(pyr, offs, hs, ws, kmax, nk, bear, ell, lvl0, lfrac, thr, lev, plain_rows, R, h, w, out):  # pragma: no cover
+def _render_kernel(pyr, offs, hs, ws, kmax, nk, bear, ell, lvl0, lfrac, thr, lev, plain_rows, single, R, h, w,
+                   out):  # pragma: no cover
     """out[t, p] = rip-map sample of the panorama in the direction R[t] @ bear[p].
 
     ``lev`` holds, per pixel, the offsets and heights of its two latitude levels (``lvl0`` and the next):
     a row where no pixel needs a longitude reduction (the common case away from the poles) takes a
-    straight two-sample loop (when ``plain_rows``); the others the general one. Both give the same values.
+    straight two-sample loop (when ``plain_rows``), or a one-sample loop when ``single`` (every pixel at
+    level 0 with no blend); the others the general one. All give the same values.
     """
     T = R.shape[0]
     n = T * h
@@ -274,6 +320,9 @@ def _render_kernel(pyr, offs, hs, ws, kmax, nk, bear, ell, lvl0, lfrac, thr, lev
                 if ca[col] < thr[p0 + col]:
                     plain = False
                     break
+            if plain and single:
+                _single_row(pyr, offs[0], hs[0], ua, va, out[t, p0:p0 + w])
+                continue
             if plain:
                 _plain_row(pyr, lev[0, p0:p0 + w], lev[1, p0:p0 + w], lev[2, p0:p0 + w], lev[3, p0:p0 + w],
                            lfrac[p0:p0 + w], ua, va, out[t, p0:p0 + w])
@@ -318,6 +367,8 @@ class RemapRenderer:
             raise PanoScanError(f"remap max_levels must be >= 1, got {self.config.max_levels}")
         if self.config.threads < 0:
             raise PanoScanError(f"remap threads must be >= 0, got {self.config.threads}")
+        if not self.config.lod_spread >= 0.0:
+            raise PanoScanError(f"remap lod_spread must be >= 0 (octaves), got {self.config.lod_spread}")
         self._pyramids: dict[int, tuple[Any, int, tuple[Any, ...]]] = {}
         self._tables: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
         self._lev_cache: dict[tuple[Any, ...], tuple[np.ndarray, np.ndarray]] = {}
@@ -330,14 +381,24 @@ class RemapRenderer:
         sub = arr[:: max(1, h // 16), :: max(1, w // 32)]
         return zlib.crc32(np.ascontiguousarray(sub).tobytes()) ^ (h << 16) ^ w
 
-    def _pyramid(self, source: Any, pano: np.ndarray) -> tuple[np.ndarray, ...]:
-        key = id(source)
+    def _pyramid(self, source: Any, pano: np.ndarray, star: float | None) -> tuple[np.ndarray, ...]:
+        """The packed rip-map; with ``star`` (one level for the whole sensor) only its pre-filtered level."""
+        key = (id(source), star)
         fp = self._fingerprint(pano)
         hit = self._pyramids.get(key)
         if hit is not None and hit[0]() is source and hit[1] == fp:
             return hit[2]
         aa = self.config.antialias
-        lat = build_pyramid(pano, self.config.max_levels if aa else 1)
+        if star is None:
+            lat = build_pyramid(pano, self.config.max_levels if aa else 1)
+        else:
+            lv = int(math.floor(star))
+            f = star - lv
+            levels = build_pyramid(pano, lv + (2 if f > 0.0 else 1))
+            base = levels[lv]
+            if f > 0.0:
+                base = ((1.0 - f) * base + f * upsample2(levels[lv + 1])).astype(np.float32)
+            lat = [base]
         grid = [longitude_levels(lv, _MAX_LON_LEVELS if aa else 0) for lv in lat]
         nk = max(len(g) for g in grid)
         padded = [pad_level(lv) for g in grid for lv in g]
@@ -365,8 +426,14 @@ class RemapRenderer:
         self._pyramids[key] = (ref, fp, packed)
         return packed
 
-    def _table(self, camera: Any, H: int, n_levels: int) -> tuple[np.ndarray, ...]:
-        key = (camera, H, n_levels, self.config.antialias, self.config.lod_bias)
+    def _table(self, camera: Any, H: int, n_levels: int) -> tuple[tuple[np.ndarray, ...], float | None]:
+        """Per pixel: bearing, level of detail, latitude level and blend, longitude threshold; the global level.
+
+        The global level (None: per-pixel blends) is where every pixel samples one pre-filtered level; the
+        per-pixel levels are then relative to it (all 0, no blend).
+        """
+        cfg = self.config
+        key = (camera, H, n_levels, cfg.antialias, cfg.lod_bias, cfg.lod_spread)
         hit = self._tables.get(key)
         if hit is not None:
             return hit
@@ -375,9 +442,15 @@ class RemapRenderer:
         if (h, w) != (camera.height, camera.width):
             raise PanoScanError(f"camera bearings have shape {bear.shape}, expected ({camera.height}, "
                                 f"{camera.width}, 3)")
-        if self.config.antialias:
-            ell = np.log2(np.maximum(sensor_pitch(bear), 1e-12) * H / math.pi) + self.config.lod_bias
+        star = None
+        if cfg.antialias:
+            ell = np.log2(np.maximum(sensor_pitch(bear), 1e-12) * H / math.pi) + cfg.lod_bias
             level = np.clip(ell, 0.0, n_levels - 1)
+            lo, hi = float(level.min()), float(level.max())
+            if hi - lo <= cfg.lod_spread:
+                star = 0.5 * (lo + hi)
+                ell = ell - star
+                level = np.zeros_like(ell)
             # cos(latitude) below which the columns are denser than the pitch by more than 2^_LON_SLACK
             thr = np.exp2(ell - level - _LON_SLACK)
         else:
@@ -389,8 +462,8 @@ class RemapRenderer:
                  frac.ravel(), thr.ravel().astype(np.float64))
         if len(self._tables) >= 8:
             self._tables.pop(next(iter(self._tables)))
-        self._tables[key] = table
-        return table
+        self._tables[key] = (table, star)
+        return table, star
 
     def _levels(self, l0: np.ndarray, offs: np.ndarray, hs: np.ndarray, nk: int) -> np.ndarray:
         """Per pixel: offset and height of its latitude level and of the next one (4 x n_pixels int64)."""
@@ -404,6 +477,15 @@ class RemapRenderer:
             self._lev_cache.pop(next(iter(self._lev_cache)))
         self._lev_cache[key] = (l0, lev)
         return lev
+
+    def one_level(self, camera: Any, height: int) -> float | None:
+        """The level every pixel of ``camera`` samples on a panorama of ``height`` rows, or None.
+
+        The level is in octaves above the panorama (pre-filtered once for the whole sensor); None means
+        each pixel blends two levels at its own pitch.
+        """
+        n_levels = n_pyramid_levels(height, self.config.max_levels if self.config.antialias else 1)
+        return self._table(camera, int(height), n_levels)[1]
 
     # ------------------------------------------------------------------------------------------ render
     def render(self, panorama: np.ndarray, camera: Any, rotations: np.ndarray) -> np.ndarray:
@@ -423,8 +505,9 @@ class RemapRenderer:
         pano = check_panorama(panorama)
         R = check_rotations(rotations)
         source = panorama if pano is panorama else getattr(panorama, "luminance", panorama)
-        flat, offs, hs, ws, kmax, nk = self._pyramid(source, pano)
-        bear, ell, l0, frac, thr = self._table(camera, pano.shape[0], len(hs))
+        n_levels = n_pyramid_levels(pano.shape[0], self.config.max_levels if self.config.antialias else 1)
+        (bear, ell, l0, frac, thr), star = self._table(camera, pano.shape[0], n_levels)
+        flat, offs, hs, ws, kmax, nk = self._pyramid(source, pano, star)
         lev = self._levels(l0, offs, hs, nk)
         h, w = camera.height, camera.width
         out = np.empty((len(R), h * w), dtype=np.float32)
@@ -434,7 +517,8 @@ class RemapRenderer:
         if self.config.threads:
             numba.set_num_threads(min(self.config.threads, numba.config.NUMBA_NUM_THREADS))
         try:
-            _render_kernel(flat, offs, hs, ws, kmax, nk, bear, ell, l0, frac, thr, lev, self._plain_rows, R, h, w, out)
+            _render_kernel(flat, offs, hs, ws, kmax, nk, bear, ell, l0, frac, thr, lev, self._plain_rows,
+                           star is not None, R, h, w, out)
         finally:
             if self.config.threads:
                 numba.set_num_threads(previous)

@@ -605,6 +605,13 @@ def _mt_4_4_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, 
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _mt_0_2_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_multi_tile` with j0=0, slots=2, final=True, use_exp=True."""
+    _multi_tile(0, 2, True, True, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
+                cp, cn, tr, dr, nn, lb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def _mt_0_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
     """:func:`_multi_tile` with j0=0, slots=4, final=True, use_exp=True."""
     _multi_tile(0, 4, True, True, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
@@ -663,7 +670,10 @@ def _pass_multi(frame, scale, knee, dt, omega0, frac, max_sub, t0f, t1f, i_prev,
         dr = drift[t:e_]
         nn = noise_next[t:e_]
         lb = s_lb[t:e_]
-        if use_exp and ns <= 4.0:
+        if use_exp and ns <= 2.0:
+            _mt_0_2_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx,
+                        rf, cp, cn, tr, dr, nn, lb)
+        elif use_exp and ns <= 4.0:
             _mt_0_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx,
                         rf, cp, cn, tr, dr, nn, lb)
         elif use_exp:

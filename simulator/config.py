@@ -97,7 +97,8 @@ class SimulatorConfig:
         filter_substep_fraction: a frame interval longer than this fraction of the pixel's time constant is
             split into equal sub-steps (v2e keeps steps below tau/3), so tau follows the intensity inside it.
         max_filter_substeps: cap on those sub-steps (the exponential update is exact for a constant tau,
-            so beyond a few sub-steps the remaining error is negligible and only costs time).
+            so beyond a few sub-steps the remaining error is negligible and only costs time: against 64
+            sub-steps, 4 and 8 both change 0.05-0.08 % of the per-pixel event counts; tests/perf/perf_substeps.py).
         leak_rate_hz: mean rate of leak ON events: the reference drifts down by C+ every 1/rate seconds.
         leak_jitter: spread of each leak interval: at every event of a pixel its drift speed is redrawn as
             ``rate * C+ / m`` with m log-normal of mean 1 and this log standard deviation.
@@ -129,7 +130,7 @@ class SimulatorConfig:
     threshold_min: float = 0.01
     cutoff_hz: float = 300.0
     filter_substep_fraction: float = 1.0 / 3.0
-    max_filter_substeps: int = 8
+    max_filter_substeps: int = 4
     leak_rate_hz: float = 0.01
     leak_jitter: float = 0.1
     leak_rate_spread_decades: float = 0.1

@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val", type=float, dest="val_fraction", help="validation fraction of the other scenes")
     p.add_argument("--seed", type=int, help="global seed")
     p.add_argument("--gt-height", type=int, help="ground-truth panorama height (width = 2 x height)")
+    p.add_argument("--max-px", type=float, dest="max_px",
+                   help="largest image motion in pixels between two rendered frames (default 0.5; 1 halves the "
+                        "frames and the cost, with ~10x larger event-time errors: tests/perf/perf_sampling.py)")
     p.add_argument("--frames", action="store_true", help="also store the rendered frames in each scene file")
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
     p.add_argument("--scheduler", help="Dask scheduler address, or local:K for a LocalCluster of K workers")
@@ -67,7 +70,7 @@ def _config(args: argparse.Namespace):  # noqa: ANN202 - returns GenerateConfig 
 
     over = {}
     for key in ("n", "source", "sensor", "scan", "renderer", "n_test", "val_fraction", "seed", "gt_height",
-                "sim_preset"):
+                "max_px", "sim_preset"):
         val = getattr(args, key, None)
         if val is not None:
             over[key] = val

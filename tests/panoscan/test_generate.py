@@ -312,6 +312,19 @@ def test_dry_run_estimates_and_writes_nothing(tmp_path, capsys):
     assert numba.get_num_threads() == threads_before
 
 
+def test_max_px_sets_the_frame_spacing(tmp_path, capsys):
+    # the tiny sensor's pixels are ~1 deg: motions this small lift the render rate above tiny's 200 Hz floor
+    # (which still holds while the sweep speeds up, so halving max_px more than doubles the frames)
+    frames = {}
+    for mp in ("0.025", "0.05"):
+        assert main(["generate", "--out", str(tmp_path / "ds"), "--preset", "tiny", "--n", "4", "--dry-run",
+                     "--json", "--max-px", mp]) == 0
+        frames[mp] = json.loads(capsys.readouterr().out)["frames_per_scene_mean"]
+    assert frames["0.05"] > 300 and 1.95 < frames["0.025"] / frames["0.05"] < 3.0, frames
+    assert main(["generate", "--out", str(tmp_path / "ds"), "--preset", "tiny", "--max-px", "0"]) == 1
+    assert "max_px must be > 0, got 0.0" in capsys.readouterr().err
+
+
 def test_profile_prints_stage_table(tmp_path, capsys):
     assert main(["generate", "--out", str(tmp_path / "ds"), "--preset", "tiny", "--n", "2", "--profile"]) == 0
     text = capsys.readouterr().out

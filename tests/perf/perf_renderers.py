@@ -8,6 +8,8 @@ undistorted pinholes of the same sizes (where Mitsuba renders directly, without 
 (rotate the bearings, arctan2 / arcsin) + ``cv2.remap`` bilinear with BORDER_WRAP. PSNR (peak = the 99th
 percentile of the panorama) is between remap and Mitsuba at 64 spp (the reference) on the same frames.
 ``remap_cpu_ms_per_frame`` is process CPU time per frame (all threads): less sensitive to a busy machine.
+``one_level`` is the pre-filtered level every pixel samples (None: per-pixel blends); ``per_pixel_*`` are
+the same renderer with ``lod_spread=0``, which blends two levels at every pixel's own pitch.
 
     .venv/bin/python tests/perf/perf_renderers.py [--frames 200] [--threads 2] [--json out.json]
 """
@@ -28,9 +30,9 @@ from panoscan.geometry import Camera, dir_to_equirect, so3_exp  # noqa: E402
 from panoscan.provenance import provenance  # noqa: E402
 
 
-def _panorama() -> tuple[np.ndarray, str]:
+def _panorama(height: int | None = None) -> tuple[np.ndarray, str]:
     shared = Path(__file__).resolve().parents[3] / "shared" / "data" / "panoramas" / "layoutnet_testPano.png"
-    if shared.is_file():
+    if height is None and shared.is_file():
         from renderers.sources import read_panorama
 
         p = read_panorama(shared)
@@ -38,7 +40,8 @@ def _panorama() -> tuple[np.ndarray, str]:
             return p.luminance, shared.name
     from renderers.synthetic import SyntheticConfig, synthetic_panorama
 
-    return synthetic_panorama(SyntheticConfig(height=1024), 0), "synthetic texture 1024x2048"
+    h = height or 1024
+    return synthetic_panorama(SyntheticConfig(height=h), 0), f"synthetic texture {h}x{2 * h}"
 
 
 def _rotations(n: int) -> np.ndarray:
@@ -94,12 +97,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mitsuba-frames", type=int, default=40, help="frames per Mitsuba measurement")
     ap.add_argument("--threads", type=int, default=2, help="numba / Dr.Jit threads")
     ap.add_argument("--no-mitsuba", action="store_true")
+    ap.add_argument("--height", type=int, help="use a synthetic texture of this many rows instead (e.g. 2048, "
+                                                  "the paper preset's worlds)")
     ap.add_argument("--json", type=Path, help="also write the results here")
     args = ap.parse_args(argv)
 
     from renderers.remap import RemapRenderer
 
-    pano, pano_name = _panorama()
+    pano, pano_name = _panorama(args.height)
     peak = float(np.percentile(pano, 99))
     R = _rotations(args.frames)
     Rm = R[:: max(1, len(R) // args.mitsuba_frames)][: args.mitsuba_frames]
@@ -110,21 +115,27 @@ def main(argv: list[str] | None = None) -> int:
         "pinhole640": Camera.pinhole(640, 480, 60.0),
     }
     remap = RemapRenderer(threads=args.threads)
+    per_pixel = RemapRenderer(threads=args.threads, lod_spread=0.0)  # the two-level blend of every pixel
     base = NaiveRemap()
     rows = []
     for name, cam in cams.items():
         base_fps, _ = _fps(base, pano, cam, R, repeat=1)
         cpu: list[float] = []
         remap_fps, _ = _fps(remap, pano, cam, R, cpu=cpu)
+        pp_fps, _ = _fps(per_pixel, pano, cam, R)
+        star = remap.one_level(cam, pano.shape[0])
         row = {"camera": name, "size": f"{cam.width}x{cam.height}", "baseline_fps": round(base_fps, 1),
                "remap_fps": round(remap_fps, 1), "remap_vs_baseline": round(remap_fps / base_fps, 2),
-               "remap_cpu_ms_per_frame": round(cpu[0], 2)}
+               "remap_cpu_ms_per_frame": round(cpu[0], 2),
+               "one_level": None if star is None else round(star, 3),
+               "per_pixel_fps": round(pp_fps, 1)}
         if not args.no_mitsuba:
             from renderers.mitsuba_render import MitsubaRenderer
 
             ref = MitsubaRenderer(spp=64, threads=args.threads).render(pano, cam, Rm[:8])
             fast = remap.render(pano, cam, Rm[:8])
             row["psnr_remap_vs_mitsuba64_db"] = round(_psnr(fast, ref, peak), 2)
+            row["psnr_per_pixel_vs_mitsuba64_db"] = round(_psnr(per_pixel.render(pano, cam, Rm[:8]), ref, peak), 2)
             for spp in (1, 4):
                 mi_r = MitsubaRenderer(spp=spp, threads=args.threads)
                 mi_fps, frames = _fps(mi_r, pano, cam, Rm, repeat=1)

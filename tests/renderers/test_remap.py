@@ -7,7 +7,7 @@ import pytest
 import renderers
 from panoscan.errors import PanoScanError, UnknownNameError
 from panoscan.geometry import Camera, dir_to_equirect, equirect_grid_dirs, equirect_to_dir, so3_exp
-from renderers.remap import RemapRenderer
+from renderers.remap import RemapConfig, RemapRenderer, n_pyramid_levels, upsample2
 from renderers.synthetic import SyntheticConfig, synthetic_panorama
 
 # Rotations (rotation vectors): identity, yaw 90, looking backward across the phi = +-pi seam, pitched
@@ -185,6 +185,42 @@ def test_plain_row_loop_equals_the_general_one(rng):
     general = RemapRenderer()
     general._plain_rows = False
     np.testing.assert_array_equal(fast.render(pano, cam, R), general.render(pano, cam, R))
+
+
+def test_upsample2_is_bilinear_at_the_finer_texel_centres(rng):
+    level = rng.random((16, 32)).astype(np.float32)
+    up = upsample2(level)
+    assert up.shape == (32, 64) and up.dtype == np.float32
+    # cv2's bilinear resize samples at the same half-pixel centres; the seam wraps: compare on a wrapped copy
+    wrapped = np.concatenate([level[:, -2:], level, level[:, :2]], axis=1)
+    ref = cv2.resize(wrapped, (2 * wrapped.shape[1], 32), interpolation=cv2.INTER_LINEAR)[:, 4:-4]
+    np.testing.assert_allclose(up[1:-1], ref[1:-1], atol=1e-6)
+    # the row beyond the pole is the first row half a turn away
+    np.testing.assert_allclose(up[0, 0], 0.75 * (0.75 * level[0, 0] + 0.25 * level[0, -1])
+                               + 0.25 * (0.75 * level[0, 16] + 0.25 * level[0, 15]), rtol=1e-6)
+
+
+def test_one_prefiltered_level_when_the_pitch_spread_is_small():
+    pano = synthetic_panorama(SyntheticConfig(height=512), 0)
+    R = so3_exp(np.stack([np.linspace(0.0, -0.6, 5), np.linspace(0.0, 2.5, 5), np.zeros(5)], 1))
+    narrow, wide = Camera.pinhole(64, 48, 60.0), Camera.pinhole(64, 48, 120.0)
+    n = n_pyramid_levels(512, RemapConfig().max_levels)
+    one = RemapRenderer()
+    (_, ell, l0, frac, _), star = one._table(narrow, 512, n)
+    assert star is not None and 1.0 < star < 2.0 and not l0.any() and not frac.any()
+    assert one.one_level(narrow, 512) == star
+    assert one.one_level(wide, 512) is None  # 2 octaves of pitch across a 120 deg pinhole
+    per_pixel = RemapRenderer(lod_spread=0.0)
+    assert per_pixel.one_level(narrow, 512) is None
+    a, b = one.render(pano, narrow, R), per_pixel.render(pano, narrow, R)
+    psnr = 10 * np.log10(b.max() ** 2 / np.mean((a - b) ** 2))
+    assert 40.0 < psnr < 90.0, psnr  # close to the per-pixel blend, but not the same thing
+    general = RemapRenderer()
+    general._plain_rows = False
+    np.testing.assert_array_equal(general.render(pano, narrow, R), a)  # the one-sample loop changes nothing
+    np.testing.assert_array_equal(one.render(pano, wide, R), per_pixel.render(pano, wide, R))
+    with pytest.raises(PanoScanError, match="lod_spread must be >= 0"):
+        RemapRenderer(lod_spread=-1.0)
 
 
 def test_bad_inputs(rotations):
