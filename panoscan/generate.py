@@ -135,10 +135,31 @@ def preset_config(name: str, **overrides: Any) -> GenerateConfig:
     return dataclasses.replace(base, **overrides) if overrides else base
 
 
+#: Bumped when scene content changes in a way that no configuration field shows (a new algorithm).
+CONTENT_VERSION = 1
+
+
+def effective_defaults(cfg: GenerateConfig) -> dict[str, Any]:
+    """What a config leaves to its parts, which decides scene content as much as the config itself.
+
+    That is the simulator's defaults and draw ranges, the resolved renderer and source configs, and
+    :data:`CONTENT_VERSION`. A release that changes any of them makes other scenes, so they are part of
+    :func:`config_hash`: a dataset is never resumed with mixed content.
+    """
+    from simulator import SimulatorConfig
+    from simulator.config import RandomizationRanges
+
+    source_config = getattr(_source(cfg), "config", None)
+    return {"content_version": CONTENT_VERSION, "simulator": to_dict(SimulatorConfig()),
+            "ranges": to_dict(RandomizationRanges()), "renderer": to_dict(_renderer(cfg).config),
+            "source": to_dict(source_config) if dataclasses.is_dataclass(source_config) else None}
+
+
 def config_hash(cfg: GenerateConfig) -> str:
     """A digest of everything that decides scene content (``n`` excluded: adding scenes keeps the others)."""
     d = to_dict(cfg)
     d.pop("n")
+    d["effective_defaults"] = effective_defaults(cfg)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -18,11 +18,12 @@ as at the equator. The latitude level depends only on the camera and the panoram
 the longitude level needs the pixel's latitude (per frame; a log2 only beyond ~45 deg latitude).
 
 One level for the whole sensor: when the latitude levels of all the sensor's pixels lie within
-``lod_spread`` octaves of each other (most lenses: 0.34 for the dvxplorer preset on a 2048-row panorama),
-every pixel samples one pre-filtered level at their middle, ``(1 - f) L_l + f up(L_l+1)`` (``up``: level
-l + 1 sampled bilinearly at level l's texel centres), instead of blending two per pixel: one bilinear
-sample instead of two, each pixel's filter within half the spread of its own pitch. Wider spreads (fisheye
-lenses) keep the per-pixel blend.
+``lod_spread`` octaves of each other (0.25 for the dvxplorer preset on a 2048-row panorama, 0.41 for a
+60-degree pinhole), every pixel samples one pre-filtered level at their middle, ``(1 - f) L_l + f
+up(L_{l+1})`` (``up``: level l + 1 sampled bilinearly at level l's texel centres), instead of blending two
+per pixel: on rows without longitude reductions one bilinear sample instead of two, each pixel's latitude
+filter within half the spread of its own pitch. Wider spreads (wide-angle lenses) and levels of odd
+height keep the per-pixel blend.
 """
 
 from __future__ import annotations
@@ -50,8 +51,9 @@ class RemapConfig:
             point samples of the full-resolution panorama.
         lod_bias: added to the pyramid level (positive: blurrier, negative: sharper, more aliasing).
         lod_spread: when the sensor's latitude levels span at most this many octaves, all pixels sample one
-            pre-filtered level at their middle (one bilinear sample per pixel; see the module notes); 0
-            keeps the per-pixel blend of two levels except where all pixels share one level.
+            pre-filtered level at their middle (one bilinear sample per pixel, each pixel's filter off its
+            own pitch by at most half the spread; see the module notes); 0 keeps the per-pixel blend of two
+            levels except where all pixels share one level.
         max_levels: most pyramid levels kept (level 0 is the panorama itself).
         threads: numba threads for a render call; 0 uses numba's current setting.
     """
@@ -136,7 +138,7 @@ def build_pyramid(pano: np.ndarray, max_levels: int) -> list[np.ndarray]:
     from renderers.gt import area_resize
 
     levels = [pano]
-    while len(levels) < max_levels and levels[-1].shape[0] >= 4:
+    for _ in range(n_pyramid_levels(pano.shape[0], max_levels) - 1):
         h = levels[-1].shape[0] // 2
         levels.append(area_resize(levels[-1], h, 2 * h))
     return levels
@@ -149,6 +151,21 @@ def n_pyramid_levels(height: int, max_levels: int) -> int:
         h //= 2
         n += 1
     return n
+
+
+def _halves_exactly(height: int, star: float) -> bool:
+    """Whether the pyramid level below ``star`` has exactly twice the rows of the next (an even height).
+
+    :func:`upsample2` needs that; an odd level (a 1125-row panorama, or 375 rows three levels below a
+    3000-row one) keeps the per-pixel blend, which samples each level in its own coordinates.
+    """
+    lv = int(math.floor(star))
+    if star - lv == 0.0:
+        return True
+    h = int(height)
+    for _ in range(lv):
+        h //= 2
+    return h % 2 == 0
 
 
 def upsample2(level: np.ndarray) -> np.ndarray:
@@ -349,8 +366,8 @@ class RemapRenderer:
     Registry ``renderers`` / ``remap``. ``RemapRenderer(config)`` or ``RemapRenderer(**config_fields)``.
     ``render`` is deterministic (each pixel is computed independently, in float64).
 
-    The panorama pyramid is cached by the identity of the panorama array (plus a fingerprint of a sparse
-    sample of its values): do not modify a panorama in place between calls and expect a fresh pyramid.
+    The panorama pyramid is cached by the identity of the panorama array and the camera's one level (plus a
+    fingerprint of a sparse sample of its values): do not modify a panorama in place between calls and expect a fresh pyramid.
     """
 
     name = "remap"
@@ -369,8 +386,8 @@ class RemapRenderer:
             raise PanoScanError(f"remap threads must be >= 0, got {self.config.threads}")
         if not self.config.lod_spread >= 0.0:
             raise PanoScanError(f"remap lod_spread must be >= 0 (octaves), got {self.config.lod_spread}")
-        self._pyramids: dict[int, tuple[Any, int, tuple[Any, ...]]] = {}
-        self._tables: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
+        self._pyramids: dict[tuple[int, float | None], tuple[Any, int, tuple[Any, ...]]] = {}
+        self._tables: dict[tuple[Any, ...], tuple[tuple[np.ndarray, ...], float | None]] = {}
         self._lev_cache: dict[tuple[Any, ...], tuple[np.ndarray, np.ndarray]] = {}
         self._plain_rows = True  # the two-sample loop for rows without longitude reductions (tests turn it off)
 
@@ -390,7 +407,7 @@ class RemapRenderer:
             return hit[2]
         aa = self.config.antialias
         if star is None:
-            lat = build_pyramid(pano, self.config.max_levels if aa else 1)
+            lat = build_pyramid(pano, self._max_levels())
         else:
             lv = int(math.floor(star))
             f = star - lv
@@ -447,14 +464,16 @@ class RemapRenderer:
             ell = np.log2(np.maximum(sensor_pitch(bear), 1e-12) * H / math.pi) + cfg.lod_bias
             level = np.clip(ell, 0.0, n_levels - 1)
             lo, hi = float(level.min()), float(level.max())
-            if hi - lo <= cfg.lod_spread:
-                star = 0.5 * (lo + hi)
+            mid = 0.5 * (lo + hi)
+            if hi - lo <= cfg.lod_spread and _halves_exactly(H, mid):
+                star = mid
                 ell = ell - star
                 level = np.zeros_like(ell)
             # cos(latitude) below which the columns are denser than the pitch by more than 2^_LON_SLACK
             thr = np.exp2(ell - level - _LON_SLACK)
-        else:
+        else:  # plain bilinear samples of the panorama itself: the one-sample loop, no pre-filter
             ell = level = thr = np.zeros((h, w))
+            star = 0.0
         l0 = np.minimum(np.floor(level), n_levels - 1).astype(np.int64)
         frac = (level - l0).astype(np.float64)
         frac[l0 >= n_levels - 1] = 0.0
@@ -478,14 +497,19 @@ class RemapRenderer:
         self._lev_cache[key] = (l0, lev)
         return lev
 
+    def _max_levels(self) -> int:
+        return self.config.max_levels if self.config.antialias else 1
+
+    def _n_levels(self, height: int) -> int:
+        return n_pyramid_levels(height, self._max_levels())
+
     def one_level(self, camera: Any, height: int) -> float | None:
         """The level every pixel of ``camera`` samples on a panorama of ``height`` rows, or None.
 
         The level is in octaves above the panorama (pre-filtered once for the whole sensor); None means
         each pixel blends two levels at its own pitch.
         """
-        n_levels = n_pyramid_levels(height, self.config.max_levels if self.config.antialias else 1)
-        return self._table(camera, int(height), n_levels)[1]
+        return self._table(camera, int(height), self._n_levels(int(height)))[1]
 
     # ------------------------------------------------------------------------------------------ render
     def render(self, panorama: np.ndarray, camera: Any, rotations: np.ndarray) -> np.ndarray:
@@ -505,8 +529,7 @@ class RemapRenderer:
         pano = check_panorama(panorama)
         R = check_rotations(rotations)
         source = panorama if pano is panorama else getattr(panorama, "luminance", panorama)
-        n_levels = n_pyramid_levels(pano.shape[0], self.config.max_levels if self.config.antialias else 1)
-        (bear, ell, l0, frac, thr), star = self._table(camera, pano.shape[0], n_levels)
+        (bear, ell, l0, frac, thr), star = self._table(camera, pano.shape[0], self._n_levels(pano.shape[0]))
         flat, offs, hs, ws, kmax, nk = self._pyramid(source, pano, star)
         lev = self._levels(l0, offs, hs, nk)
         h, w = camera.height, camera.width

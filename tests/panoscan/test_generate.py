@@ -359,6 +359,23 @@ def test_bad_names_fail_before_anything_is_written(tmp_path, capsys):
         assert not out.exists()
 
 
+def test_config_hash_covers_the_defaults_of_the_parts(tiny_dataset, monkeypatch, capsys):
+    import panoscan.generate as gen
+    from renderers.remap import RemapConfig
+    from simulator import SimulatorConfig
+
+    cfg = preset_config("tiny")
+    eff = gen.effective_defaults(cfg)
+    assert eff["simulator"]["max_filter_substeps"] == SimulatorConfig().max_filter_substeps
+    assert eff["renderer"]["lod_spread"] == RemapConfig().lod_spread and eff["source"]["height"] == 128
+    before = gen.config_hash(cfg)
+    monkeypatch.setattr(gen, "CONTENT_VERSION", gen.CONTENT_VERSION + 1)  # as a release with new defaults
+    assert gen.config_hash(cfg) != before
+    # a dataset made under the old defaults is not resumed with scenes of the new ones
+    assert main(["generate", "--out", str(tiny_dataset), "--preset", "tiny"]) == 1
+    assert "made with another config" in capsys.readouterr().err
+
+
 def test_smaller_n_than_existing_is_refused(tiny_dataset, capsys):
     assert main(["generate", "--out", str(tiny_dataset), "--preset", "tiny", "--n", "2"]) == 1
     assert "beyond --n 2" in capsys.readouterr().err

@@ -7,7 +7,7 @@ import pytest
 import renderers
 from panoscan.errors import PanoScanError, UnknownNameError
 from panoscan.geometry import Camera, dir_to_equirect, equirect_grid_dirs, equirect_to_dir, so3_exp
-from renderers.remap import RemapConfig, RemapRenderer, n_pyramid_levels, upsample2
+from renderers.remap import RemapConfig, RemapRenderer, build_pyramid, n_pyramid_levels, pad_level, upsample2
 from renderers.synthetic import SyntheticConfig, synthetic_panorama
 
 # Rotations (rotation vectors): identity, yaw 90, looking backward across the phi = +-pi seam, pitched
@@ -175,16 +175,34 @@ def test_deterministic_no_mutation_and_batching(rotations, rng):
     np.testing.assert_allclose(r.render(pano, cam, rotations[:1]), 0.25, atol=1e-6)
 
 
-def test_plain_row_loop_equals_the_general_one(rng):
-    # pitches from the equator to past 60 deg: some rows take the two-sample loop, some need longitude
-    # reductions, some have both kinds of pixels; the fast loop must not change a single value
+@pytest.mark.parametrize("lod_spread", [0.0, 0.5])
+def test_plain_row_loop_equals_the_general_one(rng, lod_spread):
+    # pitches from the equator to past 60 deg: some rows take the two-sample (per-pixel blends) or the
+    # one-sample (one level) loop, some need longitude reductions, some have both kinds of pixels; the fast
+    # loops must not change a single value
     pano = rng.random((256, 512)).astype(np.float32)
     cam = Camera.preset("davis346").with_size(96, 72)
     R = so3_exp(np.stack([np.linspace(0.0, -1.2, 9), np.linspace(0.0, 2.0, 9), np.zeros(9)], 1))
-    fast = RemapRenderer()
-    general = RemapRenderer()
+    fast = RemapRenderer(lod_spread=lod_spread)
+    assert (fast.one_level(cam, 256) is None) == (lod_spread == 0.0)  # both loops are exercised
+    general = RemapRenderer(lod_spread=lod_spread)
     general._plain_rows = False
     np.testing.assert_array_equal(fast.render(pano, cam, R), general.render(pano, cam, R))
+
+
+def test_odd_level_heights_keep_the_per_pixel_blend(rng):
+    # a 125-row panorama: the level to pre-filter is odd, so it cannot be blended with an upsampled level
+    cam = Camera.pinhole(32, 24, 60.0)
+    R = so3_exp(np.array([[0.1, 0.5, 0.0], [-0.3, 2.0, 0.1]]))
+    for H, one in ((125, False), (126, True)):
+        pano = rng.random((H, 2 * H)).astype(np.float32)
+        r = RemapRenderer()
+        star = r.one_level(cam, H)
+        assert (star is not None) == one and (star is None or 0.0 < star % 1.0), (H, star)
+        frames = r.render(pano, cam, R)
+        assert frames.shape == (2, 24, 32) and np.isfinite(frames).all()
+        if not one:
+            np.testing.assert_array_equal(frames, RemapRenderer(lod_spread=0.0).render(pano, cam, R))
 
 
 def test_upsample2_is_bilinear_at_the_finer_texel_centres(rng):
@@ -209,6 +227,12 @@ def test_one_prefiltered_level_when_the_pitch_spread_is_small():
     (_, ell, l0, frac, _), star = one._table(narrow, 512, n)
     assert star is not None and 1.0 < star < 2.0 and not l0.any() and not frac.any()
     assert one.one_level(narrow, 512) == star
+    # the level every pixel samples: (1 - f) L_l + f up(L_l+1), padded like any level
+    lv, f = int(star), star - int(star)
+    levels = build_pyramid(pano, lv + 2)
+    flat = one._pyramid(pano, pano, star)[0]
+    expect = pad_level((1.0 - f) * levels[lv] + f * upsample2(levels[lv + 1]))
+    np.testing.assert_allclose(flat[:expect.size].reshape(expect.shape), expect, rtol=1e-6, atol=1e-7)
     assert one.one_level(wide, 512) is None  # 2 octaves of pitch across a 120 deg pinhole
     per_pixel = RemapRenderer(lod_spread=0.0)
     assert per_pixel.one_level(narrow, 512) is None
