@@ -32,6 +32,38 @@ def _events(path: Path) -> dict[str, bytes]:
     return out
 
 
+def _file_differences(a: Path, b: Path) -> list[str]:
+    """What differs between two scene files beyond their bytes: attributes, dataset values, storage offsets."""
+    out = []
+    with h5py.File(a, "r") as fa, h5py.File(b, "r") as fb:
+        def attrs(name: str, ga, gb) -> None:
+            for k in sorted(set(ga.attrs) | set(gb.attrs)):
+                if k not in ga.attrs or k not in gb.attrs or not np.array_equal(ga.attrs[k], gb.attrs[k]):
+                    out.append(f"attr {name}:{k}")
+
+        def where(ds) -> list[tuple[int, int]]:
+            if ds.chunks is None:
+                return [(ds.id.get_offset() or 0, ds.id.get_storage_size())]
+            return [(c.byte_offset, c.size) for c in (ds.id.get_chunk_info(i) for i in range(ds.id.get_num_chunks()))]
+
+        def visit(name: str, obj) -> None:
+            other = fb.get(name)
+            if other is None:
+                out.append(f"missing {name}")
+            elif isinstance(obj, h5py.Dataset):
+                if not np.array_equal(obj[()], other[()]):
+                    out.append(f"values {name}")
+                elif where(obj) != where(other):
+                    out.append(f"storage {name}: {where(obj)} vs {where(other)}")
+            if other is not None:
+                attrs(name, obj, other)
+
+        attrs("/", fa, fb)
+        fa.visititems(visit)
+    first = next((i for i, (x, y) in enumerate(zip(a.read_bytes(), b.read_bytes())) if x != y), None)
+    return out + [f"first differing byte {first}"]
+
+
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny") / "ds"
@@ -116,7 +148,10 @@ def test_determinism_across_runs_workers_and_dask(tmp_path, monkeypatch):
         assert data[name] == data["a"], name
     digests = {name: [hashlib.sha256((tmp_path / name / "scenes" / f"{scene_id(i)}.h5").read_bytes()).hexdigest()
                       for i in range(3)] for name in runs}
-    assert all(d == digests["a"] for d in digests.values()), digests
+    diffs = {f"{name} scene {i}": _file_differences(tmp_path / "a" / "scenes" / f"{scene_id(i)}.h5",
+                                                    tmp_path / name / "scenes" / f"{scene_id(i)}.h5")
+             for name in runs for i in range(3) if digests[name][i] != digests["a"][i]}
+    assert not diffs, diffs
     # different seeds give different events
     other = preset_config("tiny", n=1, seed=1)
     generate(other, tmp_path / "seed1", progress=False)
