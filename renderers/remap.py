@@ -160,12 +160,7 @@ def _halves_exactly(height: int, star: float) -> bool:
     3000-row one) keeps the per-pixel blend, which samples each level in its own coordinates.
     """
     lv = int(math.floor(star))
-    if star - lv == 0.0:
-        return True
-    h = int(height)
-    for _ in range(lv):
-        h //= 2
-    return h % 2 == 0
+    return star == lv or (int(height) >> lv) % 2 == 0
 
 
 def upsample2(level: np.ndarray) -> np.ndarray:
@@ -367,7 +362,8 @@ class RemapRenderer:
     ``render`` is deterministic (each pixel is computed independently, in float64).
 
     The panorama pyramid is cached by the identity of the panorama array and the camera's one level (plus a
-    fingerprint of a sparse sample of its values): do not modify a panorama in place between calls and expect a fresh pyramid.
+    fingerprint of a sparse sample of its values): do not modify a panorama in place between calls and
+    expect a fresh pyramid.
     """
 
     name = "remap"
