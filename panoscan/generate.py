@@ -58,7 +58,13 @@ class GenerateConfig:
         threshold_diversity: draw contrast thresholds, noise and filter parameters per scene.
         sim_overrides: fixed overrides applied after the preset or the draw.
         gt_height: ground-truth panorama height (W = 2H).
-        max_px: the largest image motion of any sensor pixel between two rendered frames.
+        max_px: the largest image motion of any sensor pixel between two rendered frames (a bound over
+            the sensor and the rotation axes, so the real motion is smaller). 1 pixel is v2e's rule (its
+            ``--auto_timestamp_resolution`` interpolates until the largest flow between frames is one
+            pixel), the simulator the paper made PanoScan with; ESIM samples at 0.5. Against a 0.125-pixel
+            reference, a generator draw's per-pixel event counts differ by 0.43 % at 1 and 0.15 % at 0.5,
+            the p95 event-time error is 0.73 ms against 0.26 ms, for 2.4x fewer frames
+            (tests/perf/perf_sampling.py).
         min_rate_hz: the lowest render rate, whatever the motion.
         trajectory_rate_hz: sampling rate of the stored trajectory.
         white_level: the simulator input for the panorama's white: linear luminance is scaled by
@@ -82,7 +88,7 @@ class GenerateConfig:
     threshold_diversity: bool = True
     sim_overrides: dict[str, Any] = field(default_factory=dict)
     gt_height: int = 512
-    max_px: float = 0.5
+    max_px: float = 1.0
     min_rate_hz: float = 100.0
     trajectory_rate_hz: float = 1000.0
     white_level: float = 1.0

@@ -439,7 +439,7 @@ def _seg(j, use_exp, nsegf, a1, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh,
     Returns the filtered signal and the input at the sub-step's end and the updated "no event" flag.
     The coefficients are :func:`_filter_coeffs`' (the exponential evaluated only when ``use_exp``; without
     it a sub-step with a >= 0.5 clears the flag, leaving the pixel to the walk). The same arithmetic as the
-    walk's sub-steps (``_walk_pixel``), operation for operation.
+    walk's sub-steps (``_walk_pixels``), operation for operation.
     """
     act = j < nsegf
     last = j + 1 == nsegf
@@ -710,14 +710,17 @@ def _pass_ok(s_lb, s_ok):
         s_ok[q] = 1 if v == v else 0
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
-def _walk_pixel(p, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
                 i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
                 s_x1, n, cap, base, buf_t, buf_pix, buf_p):
-    """Walk pixel ``p`` through the interval event by event; return the new buffer fill, -1 when full.
+    """Walk the pixels ``s_idx[j0:j1]`` through the interval event by event; return (buffer fill, stop).
 
-    On -1 nothing of the pixel is written (its state and events stay as they were), so a later call with
-    larger buffers walks it again from scratch.
+    ``stop`` is -1 when all were walked, else the position in ``s_idx`` of the pixel whose events did not
+    fit: nothing of that pixel is written (its state and events stay as they were; the fill returned is
+    the one before it), so a later call with larger buffers walks it again from scratch. One call per
+    block and frame, with the pixel loop inside: a numba-inlined per-pixel function would bind its ~25
+    array arguments at every pixel, each binding an atomic reference-count update.
     """
     scale = prm[0]
     knee = prm[1]
@@ -737,165 +740,168 @@ def _walk_pixel(p, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_r
     t0f = float(t0_us)
     inv1k = 1.0 / (1.0 + knee)
     inv_frac = 1.0 / frac
+    for jj in range(j0, j1):
+        p = s_idx[jj]
+        n_start = n
 
-    i1 = frame[p] * scale
-    if not (i1 > 0.0):
-        i1 = 0.0
-    i1s = np.float32(i1)
-    x1 = s_x1[p]
-    i0 = float(i_prev[p])
-    la = float(lpf[p])
-    x0 = float(x_prev[p]) if filt else la
-    nseg = 1
-    inv_n = 1.0
-    if filt and a_max > frac:  # a frame with sub-steps: _multi_tile's arithmetic
-        bwh = (max(i0, i1) + knee) * inv1k
-        nsegf = _n_substeps(a_max * (bwh if bwh < 1.0 else 1.0), inv_frac, max_sub)
-        nseg = int(nsegf)
-        inv_n = 1.0 / nsegf
-        if nseg == 1:
-            bw = (0.5 * (i0 + i1) + knee) * inv1k
-            e, phi = _filter_coeffs(a_max * (bw if bw < 1.0 else 1.0))
+        i1 = frame[p] * scale
+        if not (i1 > 0.0):
+            i1 = 0.0
+        i1s = np.float32(i1)
+        x1 = s_x1[p]
+        i0 = float(i_prev[p])
+        la = float(lpf[p])
+        x0 = float(x_prev[p]) if filt else la
+        nseg = 1
+        inv_n = 1.0
+        if filt and a_max > frac:  # a frame with sub-steps: _multi_tile's arithmetic
+            bwh = (max(i0, i1) + knee) * inv1k
+            nsegf = _n_substeps(a_max * (bwh if bwh < 1.0 else 1.0), inv_frac, max_sub)
+            nseg = int(nsegf)
+            inv_n = 1.0 / nsegf
+            if nseg == 1:
+                bw = (0.5 * (i0 + i1) + knee) * inv1k
+                e, phi = _filter_coeffs(a_max * (bw if bw < 1.0 else 1.0))
+                lb = x1 - (x1 - x0) * phi + (la - x0) * e
+            else:
+                lb = la  # computed per segment below
+        elif filt:
+            e, phi = _filter_coeffs(a_max * _bandwidth(0.5 * (i0 + i1), knee))
             lb = x1 - (x1 - x0) * phi + (la - x0) * e
         else:
-            lb = la  # computed per segment below
-    elif filt:
-        e, phi = _filter_coeffs(a_max * _bandwidth(0.5 * (i0 + i1), knee))
-        lb = x1 - (x1 - x0) * phi + (la - x0) * e
-    else:
-        lb = x1
-    h = dt * inv_n
-    hw = h * omega0
-    dxn = (x1 - x0) * inv_n
-    bw0 = (i0 + knee) * inv1k
-    bws = ((i1 - i0) * inv_n) * inv1k
-    rf = float(ref[p])
-    tn_abs = noise_next[p] if noise_on else _INF
-    pend = rf != rf
-    d = float(drift[p])
-    tcur = 0.0
-    if pend:
-        ru = (refr_until[p] - t0f) * 1e-6
-    else:
-        ru = 0.0
-        if leak_on:
-            rf = rf - d * ((t0f - t_ref[p]) * 1e-6)
-    tn = (tn_abs - t0f) * 1e-6
-    r_max = float(noise_rate[p])
-    hot = (pflags[p] & FLAG_HOT) != 0
-    cp = float(cpos[p])
-    cn = float(cneg[p])
-    nc = np.int64(noise_count[p])
-    ec = np.int64(ev_count[p])
-    xa = x0
-    lb1 = lb
-    for j in range(nseg):
-        if nseg == 1:
-            ta = 0.0
-            tb = dt
-            xb = x1
-            lb = lb1
-        else:  # the same arithmetic as _seg
-            last = j == nseg - 1
-            ta = j * h
-            tb = dt if last else (j + 1) * h
-            xb = x1 if last else x0 + dxn * float(j + 1)
-            bw = bw0 + bws * (j + 0.5)
-            bw = bw if bw < 1.0 else 1.0
-            e, phi = _filter_coeffs(hw * bw)
-            lb = xb - (xb - xa) * phi + (la - xa) * e
-        if not pend:  # bring the reference to the segment start
-            rf -= d * (ta - tcur)
-            tcur = ta
-            if tn > tb:  # no crossing when the band holds at both ends
-                diff_b = lb - rf + d * (tb - ta)
-                if diff_b < cp and diff_b > -cn:
-                    la = lb
-                    xa = xb
+            lb = x1
+        h = dt * inv_n
+        hw = h * omega0
+        dxn = (x1 - x0) * inv_n
+        bw0 = (i0 + knee) * inv1k
+        bws = ((i1 - i0) * inv_n) * inv1k
+        rf = float(ref[p])
+        tn_abs = noise_next[p] if noise_on else _INF
+        pend = rf != rf
+        d = float(drift[p])
+        tcur = 0.0
+        if pend:
+            ru = (refr_until[p] - t0f) * 1e-6
+        else:
+            ru = 0.0
+            if leak_on:
+                rf = rf - d * ((t0f - t_ref[p]) * 1e-6)
+        tn = (tn_abs - t0f) * 1e-6
+        r_max = float(noise_rate[p])
+        hot = (pflags[p] & FLAG_HOT) != 0
+        cp = float(cpos[p])
+        cn = float(cneg[p])
+        nc = np.int64(noise_count[p])
+        ec = np.int64(ev_count[p])
+        xa = x0
+        lb1 = lb
+        for j in range(nseg):
+            if nseg == 1:
+                ta = 0.0
+                tb = dt
+                xb = x1
+                lb = lb1
+            else:  # the same arithmetic as _seg
+                last = j == nseg - 1
+                ta = j * h
+                tb = dt if last else (j + 1) * h
+                xb = x1 if last else x0 + dxn * float(j + 1)
+                bw = bw0 + bws * (j + 0.5)
+                bw = bw if bw < 1.0 else 1.0
+                e, phi = _filter_coeffs(hw * bw)
+                lb = xb - (xb - xa) * phi + (la - xa) * e
+            if not pend:  # bring the reference to the segment start
+                rf -= d * (ta - tcur)
+                tcur = ta
+                if tn > tb:  # no crossing when the band holds at both ends
+                    diff_b = lb - rf + d * (tb - ta)
+                    if diff_b < cp and diff_b > -cn:
+                        la = lb
+                        xa = xb
+                        continue
+            elif ru > tb and tn > tb:
+                la = lb
+                xa = xb
+                continue
+            sl = (lb - la) / (tb - ta)
+            while True:
+                t_sig = _INF
+                pol = 0
+                if not pend:
+                    diff = la + sl * (tcur - ta) - rf
+                    g = sl + d
+                    if g > 0.0:
+                        gap = cp - diff
+                        t_sig = tcur + (gap / g if gap > 0.0 else 0.0)
+                        pol = 1
+                    elif g < 0.0:
+                        gap = -cn - diff
+                        t_sig = tcur + (gap / g if gap < 0.0 else 0.0)
+                        pol = -1
+                elif ru <= tn and ru <= tb:
+                    # end of the refractory period: the reference takes the signal's value
+                    tcur = ru if ru > ta else ta
+                    rf = la + sl * (tcur - ta)
+                    pend = False
                     continue
-        elif ru > tb and tn > tb:
+                is_noise = tn <= t_sig
+                te = tn if is_noise else t_sig
+                if te > tb:
+                    break
+                if is_noise:
+                    nc += 1
+                    tn = te - _log_u(uniform01(key, p, nc, _S_NOISE_EXP)) / r_max
+                    if pend:
+                        continue  # inside the refractory period: dropped
+                    if not hot:  # thinning: keep with probability rate(I(te)) / max rate
+                        it = i0 + (i1 - i0) * (te / dt)
+                        keep = (1.0 - (1.0 - shot_k) * _bandwidth(it, knee)) / shot_smax
+                        if uniform01(key, p, nc, _S_NOISE_ACCEPT) > keep:
+                            continue
+                    pol = 1 if uniform01(key, p, nc, _S_NOISE_POL) <= p_on[p] else -1
+                if n >= cap:
+                    return n_start, jj
+                tu = int(round(te * 1e6))
+                if tu < 1:
+                    tu = 1
+                t_ev = t0_us + tu
+                if t_ev > t1_us:
+                    t_ev = t1_us
+                k = base + n
+                buf_t[k] = t_ev
+                buf_pix[k] = p
+                buf_p[k] = pol
+                n += 1
+                ec += 1
+                if t_refr > 0.0:
+                    pend = True
+                    ru = te + t_refr
+                elif is_noise:
+                    rf = la + sl * (te - ta)
+                    tcur = te
+                else:
+                    rf = rf - d * (te - tcur) + (cp if pol > 0 else -cn)
+                    tcur = te
+                d = _leak_drift(key, p, ec, leak_rate[p], cp, jitter)
             la = lb
             xa = xb
-            continue
-        sl = (lb - la) / (tb - ta)
-        while True:
-            t_sig = _INF
-            pol = 0
-            if not pend:
-                diff = la + sl * (tcur - ta) - rf
-                g = sl + d
-                if g > 0.0:
-                    gap = cp - diff
-                    t_sig = tcur + (gap / g if gap > 0.0 else 0.0)
-                    pol = 1
-                elif g < 0.0:
-                    gap = -cn - diff
-                    t_sig = tcur + (gap / g if gap < 0.0 else 0.0)
-                    pol = -1
-            elif ru <= tn and ru <= tb:
-                # end of the refractory period: the reference takes the signal's value
-                tcur = ru if ru > ta else ta
-                rf = la + sl * (tcur - ta)
-                pend = False
-                continue
-            is_noise = tn <= t_sig
-            te = tn if is_noise else t_sig
-            if te > tb:
-                break
-            if is_noise:
-                nc += 1
-                tn = te - _log_u(uniform01(key, p, nc, _S_NOISE_EXP)) / r_max
-                if pend:
-                    continue  # inside the refractory period: dropped
-                if not hot:  # thinning: keep with probability rate(I(te)) / max rate
-                    it = i0 + (i1 - i0) * (te / dt)
-                    keep = (1.0 - (1.0 - shot_k) * _bandwidth(it, knee)) / shot_smax
-                    if uniform01(key, p, nc, _S_NOISE_ACCEPT) > keep:
-                        continue
-                pol = 1 if uniform01(key, p, nc, _S_NOISE_POL) <= p_on[p] else -1
-            if n >= cap:
-                return -1
-            tu = int(round(te * 1e6))
-            if tu < 1:
-                tu = 1
-            t_ev = t0_us + tu
-            if t_ev > t1_us:
-                t_ev = t1_us
-            k = base + n
-            buf_t[k] = t_ev
-            buf_pix[k] = p
-            buf_p[k] = pol
-            n += 1
-            ec += 1
-            if t_refr > 0.0:
-                pend = True
-                ru = te + t_refr
-            elif is_noise:
-                rf = la + sl * (te - ta)
-                tcur = te
-            else:
-                rf = rf - d * (te - tcur) + (cp if pol > 0 else -cn)
-                tcur = te
-            d = _leak_drift(key, p, ec, leak_rate[p], cp, jitter)
-        la = lb
-        xa = xb
-    if keep_i:
-        i_prev[p] = i1s
-    if filt:
-        x_prev[p] = x1
-    lpf[p] = lb
-    if pend:
-        ref[p] = np.nan
-        refr_until[p] = t0f + ru * 1e6
-    else:
-        ref[p] = rf
-        t_ref[p] = t0f + tcur * 1e6
-    drift[p] = d
-    if noise_on:
-        noise_next[p] = t0f + tn * 1e6
-    noise_count[p] = nc
-    ev_count[p] = ec
-    return n
+        if keep_i:
+            i_prev[p] = i1s
+        if filt:
+            x_prev[p] = x1
+        lpf[p] = lb
+        if pend:
+            ref[p] = np.nan
+            refr_until[p] = t0f + ru * 1e6
+        else:
+            ref[p] = rf
+            t_ref[p] = t0f + tcur * 1e6
+        drift[p] = d
+        if noise_on:
+            noise_next[p] = t0f + tn * 1e6
+        noise_count[p] = nc
+        ev_count[p] = ec
+    return n, -1
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
@@ -991,16 +997,12 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
             for q in range(block_start[b], hi):
                 s_idx[nw] = q
                 nw += 1 - s_ok[q]
-            for j in range(lo, nw):
-                p = s_idx[j]
-                m = _walk_pixel(p, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
-                                i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count,
-                                ev_count, s_x1, n, cap, base, buf_t, buf_pix, buf_p)
-                if m < 0:
-                    full = True
-                    block_start[b] = p
-                    break
-                n = m
+            n, stop = _walk_pixels(s_idx, lo, nw, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate,
+                                   p_on, pflags, i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next,
+                                   noise_count, ev_count, s_x1, n, cap, base, buf_t, buf_pix, buf_p)
+            if stop >= 0:
+                full = True
+                block_start[b] = s_idx[stop]
             if full:
                 break
             frame_end[b, k] = n

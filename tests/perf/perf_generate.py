@@ -3,9 +3,11 @@
 Runs the real pipeline (procedural world by default, dvxplorer, one full 360-degree yaw sweep at 20 deg/s,
 threshold diversity) in a child process limited to one thread, and projects the cost of 4370 scenes on this
 machine and per 100 cores. A baseline in the same run: the same scene with the synthetic source (no Mitsuba),
-which separates the panorama's cost from the scan's.
+which separates the panorama's cost from the scan's. ``--max-px A B ...`` runs the scene at each frame spacing
+(the preset's when not given), one after the other in the same run, so they compare as ratios.
 
     .venv/bin/python tests/perf/perf_generate.py [--source procedural|synthetic|folder:PATH] [--speed 20]
+        [--max-px 1 0.5] [--no-baseline]
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ from panoscan.execution import limit_threads
 limit_threads(1)
 from panoscan.generate import preset_config, make_scene
 args = json.loads(sys.argv[1])
+extra = {"max_px": args["max_px"]} if args["max_px"] is not None else {}
 cfg = preset_config("paper", n=1, n_test=0, scan="yaw-sweep", source=args["source"],
-                    source_config=args["source_config"],
+                    source_config=args["source_config"], **extra,
                     scan_overrides={"speed_dps": [args["speed"], args["speed"]], "yaw_extent_deg": [360, 360]})
 t0 = time.perf_counter(); c0 = time.process_time()
 rec = make_scene(cfg, 0, args["out"])
@@ -35,11 +38,12 @@ print(json.dumps(rec))
 """
 
 
-def run_one(source: str, source_config: dict, speed: float) -> dict:
-    """One scene in a fresh single-threaded process."""
+def run_one(source: str, source_config: dict, speed: float, max_px: float | None = None) -> dict:
+    """One scene in a fresh single-threaded process (``max_px`` None: the preset's)."""
     with tempfile.TemporaryDirectory(prefix="perf-generate-") as tmp:
         env = {**os.environ, "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-        arg = json.dumps({"source": source, "source_config": source_config, "speed": speed, "out": tmp})
+        arg = json.dumps({"source": source, "source_config": source_config, "speed": speed, "max_px": max_px,
+                          "out": tmp})
         out = subprocess.run([sys.executable, "-c", CHILD, arg], env=env, capture_output=True, text=True)
         if out.returncode:
             raise SystemExit(out.stderr[-3000:])
@@ -51,12 +55,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--source", default="procedural")
     ap.add_argument("--speed", type=float, default=20.0)
+    ap.add_argument("--max-px", type=float, nargs="+", default=[None], help="frame spacings to run (preset's: none)")
     ap.add_argument("--no-baseline", action="store_true")
     a = ap.parse_args()
     runs = {}
     if not a.no_baseline:
         runs["synthetic 2048x4096 (baseline)"] = run_one("synthetic", {"height": 2048}, a.speed)
-    runs[f"{a.source} (paper)"] = run_one(a.source, {}, a.speed)
+    for mp in a.max_px:
+        label = "" if mp is None else f", max_px {mp:g}"
+        runs[f"{a.source} (paper{label})"] = run_one(a.source, {}, a.speed, mp)
     for name, r in runs.items():
         print(f"== {name}")
         print(f"  frames {r['frames']}, events {r['events'] / 1e6:.2f} M, file {r['bytes'] / 1e6:.1f} MB "
