@@ -63,8 +63,8 @@ class GenerateConfig:
             ``--auto_timestamp_resolution`` interpolates until the largest flow between frames is one
             pixel), the simulator the paper made PanoScan with; ESIM samples at 0.5. Against a 0.125-pixel
             reference, a generator draw's per-pixel event counts differ by 0.43 % at 1 and 0.15 % at 0.5,
-            the p95 event-time error is 0.73 ms against 0.26 ms, for 2.4x fewer frames
-            (tests/perf/perf_sampling.py).
+            the p95 event-time error is 0.73 ms against 0.26 ms (tests/perf/perf_sampling.py), for
+            half the frames or fewer (2.4x fewer on a paper scene: tests/perf/perf_generate.py).
         min_rate_hz: the lowest render rate, whatever the motion.
         trajectory_rate_hz: sampling rate of the stored trajectory.
         white_level: the simulator input for the panorama's white: linear luminance is scaled by
