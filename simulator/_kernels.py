@@ -981,7 +981,6 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
         base = b * cap
         n = block_n[b]
         k = block_frame[b]
-        full = False
         while k < n_frames:
             frame = frames[k]
             t0_us = times[k]
@@ -1000,10 +999,8 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
             n, stop = _walk_pixels(s_idx, lo, nw, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate,
                                    p_on, pflags, i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next,
                                    noise_count, ev_count, s_x1, n, cap, base, buf_t, buf_pix, buf_p)
-            if stop >= 0:
-                full = True
+            if stop >= 0:  # the buffer is full: resume at that pixel in the next call
                 block_start[b] = s_idx[stop]
-            if full:
                 break
             frame_end[b, k] = n
             phase[b] = 0
