@@ -137,13 +137,26 @@ def _encode_attr(key: str, value: Any) -> tuple[Any, bool]:
 
 
 def _create(parent: Any, name: str, **kwargs: Any) -> Any:
-    """``parent.create_dataset(name, **kwargs)`` with an explicit fill value of 0.
+    """``parent.create_dataset(name, **kwargs)`` with an explicit fill value of 0, flushed when given data.
 
-    HDF5 then initialises each chunk it allocates, so the part of a partial (last or edge) chunk beyond
-    the extent holds zeros, not whatever the process's memory held - which made whole files differ now and
-    then between processes with equal content.
+    The fill value: HDF5 then initialises each chunk it allocates, so the part of a partial (last or edge)
+    chunk beyond the extent holds zeros, not whatever the process's memory held - which made whole files
+    differ now and then between processes with equal content. The flush: see :func:`_written`.
     """
-    return parent.create_dataset(name, fillvalue=0, **kwargs)
+    ds = parent.create_dataset(name, fillvalue=0, **kwargs)
+    return _written(ds) if "data" in kwargs else ds
+
+
+def _written(ds: Any) -> Any:
+    """Flush a dataset just written: its cached chunks get their file space now, in write order.
+
+    Otherwise HDF5 allocates them when they leave the chunk cache, which for a dataset written once is
+    when its last h5py object closes: a moment that depends on what keeps the object alive. A Dask
+    worker did keep some alive longer than the main process, and the same scene then had other bytes
+    (gt/mask's object header before gt/luma's chunks instead of after).
+    """
+    ds.flush()
+    return ds
 
 
 def _json_default(obj: Any) -> Any:
@@ -494,6 +507,8 @@ class SceneWriter:
         dsf[n0:] = fr.astype(np.float32, copy=False)
         dst.resize((n0 + t.shape[0],))
         dst[n0:] = t.astype(np.int64)
+        _written(dsf)
+        _written(dst)
 
     def set_attrs(self, **attrs: Any) -> None:
         """Set root attributes (written on close; later calls override earlier ones).

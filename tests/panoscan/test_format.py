@@ -100,6 +100,27 @@ def test_round_trip_fields_and_metadata(scene_file, events):
     assert validate(scene_file) == []
 
 
+def test_file_layout_does_not_depend_on_when_dataset_objects_die(tmp_path, events, monkeypatch):
+    # HDF5 allocates a chunk's file space when the chunk leaves the dataset's cache, e.g. when h5py closes
+    # the dataset as its last Python reference goes. A Dask worker kept some alive longer than the main
+    # process did (gt/mask's header then landed before gt/luma's chunks: same values, other bytes), so
+    # here every dataset object the writer creates is kept alive to the end: the bytes must not change
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
+    plain = file_sha256(write_scene(tmp_path / "plain.h5", events, frames=True))
+    kept = []
+    create = h5py.Group.create_dataset
+
+    def create_and_keep(self, *args, **kwargs):
+        ds = create(self, *args, **kwargs)
+        kept.append(ds)
+        return ds
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", create_and_keep)
+    held = file_sha256(write_scene(tmp_path / "held.h5", events, frames=True))
+    assert len(kept) > 5
+    assert held == plain
+
+
 def test_every_chunked_dataset_has_a_fill_value(scene_file):
     # a user-defined fill value makes HDF5 initialise the chunks it allocates: without it the unused part
     # of a partial chunk holds stale process memory, and whole files differ between otherwise equal runs
