@@ -71,7 +71,8 @@ def register_spherical_sensor(mi: Any) -> str:
             off, crop, size = film.crop_offset(), film.crop_size(), film.size()
             y = sample2.y
             if int(crop.y) != int(size.y) or int(off.y):  # a row band: back to full-film coordinates
-                y = (y + float(int(off.y) // int(crop.y))) * float(int(crop.y))
+                # the band's index opaque: one compiled kernel for every band (a literal made one each)
+                y = (y + dr.opaque(mi.Float, float(int(off.y) // int(crop.y)))) * float(int(crop.y))
                 y = y * float(np.float32(1.0) / np.float32(int(size.y)))
             phi = (sample2.x - 0.5) * dr.two_pi
             theta = (y - 0.5) * dr.pi
@@ -141,6 +142,7 @@ def register_band_sampler(mi: Any) -> str:
             if not self.offset:
                 return
             seed = mi.UInt32(seed)
+            dr.make_opaque(seed)  # a literal seed would compile a kernel per pass and per world
             idx = dr.arange(mi.UInt32, wavefront_size) + dr.opaque(mi.UInt32, self.offset)
             v0, v1 = mi.sample_tea_32(dr.opaque(mi.UInt32, 0) + seed, idx)  # base seed 0 (the default)
             rng = mi.PCG32()
