@@ -713,8 +713,11 @@ def _pass_ok(s_lb, s_ok):
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
                 i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
-                s_x1, n, cap, base, buf_t, buf_pix, buf_p):
+                s_x1, s_dn, n, cap, base, buf_t, buf_pix, buf_p):
     """Walk the pixels ``s_idx[j0:j1]`` through the interval event by event; return (buffer fill, stop).
+
+    ``s_dn[jj]`` is the drift after the next event of pixel ``s_idx[jj]`` (:func:`_next_drifts`), used at
+    its first event in the interval; later ones draw theirs here.
 
     ``stop`` is -1 when all were walked, else the position in ``s_idx`` of the pixel whose events did not
     fit: nothing of that pixel is written (its state and events stay as they were; the fill returned is
@@ -793,6 +796,7 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
         cn = float(cneg[p])
         nc = np.int64(noise_count[p])
         ec = np.int64(ev_count[p])
+        ec0 = ec
         xa = x0
         lb1 = lb
         for j in range(nseg):
@@ -882,7 +886,7 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
                 else:
                     rf = rf - d * (te - tcur) + (cp if pol > 0 else -cn)
                     tcur = te
-                d = _leak_drift(key, p, ec, leak_rate[p], cp, jitter)
+                d = s_dn[jj] if leak_on and ec == ec0 + 1 else _leak_drift(key, p, ec, leak_rate[p], cp, jitter)
             la = lb
             xa = xb
         if keep_i:
@@ -902,6 +906,39 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
         noise_count[p] = nc
         ev_count[p] = ec
     return n, -1
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _next_drifts(s_idx, j0, j1, key, leak_rate, cpos, ev_count, jitter, s_dn, s_g):
+    """``s_dn[jj]`` = the drift after the next event of each pixel ``s_idx[jj]`` to walk (jj in [j0, j1)).
+
+    The same draw as the walk's :func:`_leak_drift` at that event (the same operations, without its
+    branches), made here for all the pixels at once: gathered into ``s_g`` (float64, 3 x n), then one
+    vectorised loop, instead of one dependent ~200-cycle chain (two hashes, log, sqrt, cos, exp) at each
+    event inside the walk.
+    """
+    for jj in range(j0, j1):
+        p = s_idx[jj]
+        s_g[0, jj] = leak_rate[p]
+        s_g[1, jj] = cpos[p]
+        s_g[2, jj] = float(ev_count[p]) + 1.0
+    _draw_drifts(s_idx[j0:j1], key, s_g[0, j0:j1], s_g[1, j0:j1], s_g[2, j0:j1], jitter, s_dn[j0:j1])
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _draw_drifts(pix, key, rate, thr, ec, jitter, out):
+    """``out = _leak_drift(key, pix, ec, rate, thr, jitter)`` elementwise, branch-free (vectorisable)."""
+    for q in range(pix.shape[0]):
+        # a float32 product, as in the walk (numba's float() of a float32 stays float32)
+        d = np.float32(rate[q]) * np.float32(thr[q])
+        p = pix[q]
+        c = np.int64(ec[q])
+        u1 = uniform01(key, p, c, _S_LEAK_A)
+        u2 = uniform01(key, p, c, _S_LEAK_B)
+        z = math.sqrt(-2.0 * _log_u(u1)) * _cos_2pi(u2)
+        dj = d * _exp_neg(jitter * z - 0.5 * jitter * jitter)
+        d = dj if jitter > 0.0 else d
+        out[q] = d if rate[q] > 0.0 else 0.0
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
@@ -954,7 +991,7 @@ def _passes(fr, t0_us, t1_us, prm, cpos, cneg, i_prev, x_prev, lpf, ref, t_ref, 
 def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
                i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
                block_lo, block_hi, block_frame, block_start, phase, cap, buf_t, buf_pix, buf_p, block_n,
-               frame_end, s_x1, s_lb, s_ok, s_idx):
+               frame_end, s_x1, s_lb, s_ok, s_idx, s_dn, s_g):
     """Advance the pixel blocks ``blocks`` through the frames of a chunk (``frames`` T x n_pixels).
 
     Frame ``k`` covers the interval ``(times[k], times[k + 1]]``. A block is a contiguous range of pixels
@@ -996,9 +1033,11 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
             for q in range(block_start[b], hi):
                 s_idx[nw] = q
                 nw += 1 - s_ok[q]
+            if prm[11] > 0.0:
+                _next_drifts(s_idx, lo, nw, key, leak_rate, cpos, ev_count, prm[9], s_dn, s_g)
             n, stop = _walk_pixels(s_idx, lo, nw, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate,
                                    p_on, pflags, i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next,
-                                   noise_count, ev_count, s_x1, n, cap, base, buf_t, buf_pix, buf_p)
+                                   noise_count, ev_count, s_x1, s_dn, n, cap, base, buf_t, buf_pix, buf_p)
             if stop >= 0:  # the buffer is full: resume at that pixel in the next call
                 block_start[b] = s_idx[stop]
                 break
