@@ -48,6 +48,20 @@ def import_mitsuba(variant: str = "llvm_ad_rgb", fallback: str = "scalar_rgb") -
         return mi, fallback
 
 
+def _follow_thread_budget() -> None:
+    """Give Dr.Jit the thread count numba has here: the budget of this worker (``panoscan.execution``).
+
+    Dr.Jit otherwise starts one thread per core in every process, so K generate workers ran K times the
+    machine's cores while rendering, and a one-thread worker spent ~20 % more CPU on a panorama.
+    """
+    import drjit as dr
+    import numba
+
+    n = int(numba.get_num_threads())
+    if dr.thread_count() != n:
+        dr.set_thread_count(n)
+
+
 def _texture(mi: Any, arr: np.ndarray) -> dict:
     arr = np.ascontiguousarray(arr, dtype=np.float32)
     if arr.ndim == 2:
@@ -290,6 +304,7 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
     t: dict = timings if timings is not None else {}
     t0 = time.perf_counter()
     mi, used = import_mitsuba(variant, fallback)
+    _follow_thread_budget()
     sky = bake_sunsky(mi, world.sky, world.sun_direction(), sky_height) if world.sky else None
     scene = build_scene(mi, world, height=height, sky=sky)
     t["scene"] = time.perf_counter() - t0

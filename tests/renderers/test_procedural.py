@@ -107,6 +107,22 @@ def test_deterministic(source: ProceduralSource, panos: dict) -> None:
     assert np.array_equal(again.rgb, panos["street"].rgb)
 
 
+def test_render_uses_the_worker_thread_budget_with_identical_pixels(source: ProceduralSource, panos: dict) -> None:
+    import drjit as dr
+    import numba
+
+    before = (numba.get_num_threads(), dr.thread_count())
+    try:
+        dr.set_thread_count(2)
+        numba.set_num_threads(1)  # what panoscan.execution.limit_threads gives a one-thread worker
+        one = source.panorama(0, 11, family="street")
+        assert dr.thread_count() == 1  # Dr.Jit follows it instead of one thread per core
+    finally:
+        numba.set_num_threads(before[0])
+        dr.set_thread_count(before[1])
+    assert np.array_equal(one.rgb, panos["street"].rgb)
+
+
 def test_different_seeds_differ(source: ProceduralSource, panos: dict) -> None:
     other = source.panorama(0, 12, family="street")
     assert other.id != panos["street"].id
