@@ -353,6 +353,9 @@ def init_pixels(frame, t0_us, prm, key, cpos, leak_rate, noise_rate, ref_offset,
 # The first passes over a block touch few arrays each, so that LLVM vectorises them (its runtime alias
 # checks give up beyond a handful of arrays per loop).
 
+# They widen the float32 state with np.float64(): numba's float() of a float32 stays a float32, and
+# L0 - x0 of two float32 values is inexact in float32 (the walk computes in float64; the two must agree).
+
 # They take views of one block and index them from 0 (numba then knows the index is not negative and
 # emits plain vector loads instead of gathers).
 
@@ -377,7 +380,7 @@ def _pass_filter(frame, scale, knee, a_max, frac, i_prev, x_prev, lpf, s_x1, s_l
         i1 = frame[q] * scale
         i1 = i1 if i1 > 0.0 else 0.0
         i0 = float(i_prev[q])
-        x0 = float(x_prev[q])
+        x0 = np.float64(x_prev[q])
         x1 = s_x1[q]
         bw = (0.5 * (i0 + i1) + knee) * inv
         bw = bw if bw < 1.0 else 1.0
@@ -387,7 +390,7 @@ def _pass_filter(frame, scale, knee, a_max, frac, i_prev, x_prev, lpf, s_x1, s_l
         a = a_max * bw
         phi = _phi_series(a)
         e = 1.0 - a * phi
-        lb = x1 - (x1 - x0) * phi + (float(lpf[q]) - x0) * e
+        lb = x1 - (x1 - x0) * phi + (np.float64(lpf[q]) - x0) * e
         s_lb[q] = lb if (a_max * bwh <= frac and a < 0.5) else np.nan
 
 
@@ -486,9 +489,9 @@ def _multi_tile(j0, slots, final, use_exp, frame, scale, knee, dt, omega0, inv_f
         i1 = frame[q] * scale
         i1 = i1 if i1 > 0.0 else 0.0
         i0 = float(i_prev[q])
-        x0 = float(x_prev[q])
+        x0 = np.float64(x_prev[q])
         x1 = s_x1[q]
-        la = s_lb[q] if j0 > 0 else float(lpf[q])
+        la = s_lb[q] if j0 > 0 else np.float64(lpf[q])
         ih = i0 if i0 > i1 else i1
         bwh = (ih + knee) * inv1k
         bwh = bwh if bwh < 1.0 else 1.0
@@ -544,7 +547,7 @@ def _single_tile(frame, scale, knee, a_max, frac, t1f, i_prev, x_prev, lpf, s_x1
         i1 = frame[q] * scale
         i1 = i1 if i1 > 0.0 else 0.0
         i0 = float(i_prev[q])
-        x0 = float(x_prev[q])
+        x0 = np.float64(x_prev[q])
         x1 = s_x1[q]
         bw = (0.5 * (i0 + i1) + knee) * inv
         bw = bw if bw < 1.0 else 1.0
@@ -554,7 +557,7 @@ def _single_tile(frame, scale, knee, a_max, frac, t1f, i_prev, x_prev, lpf, s_x1
         a = a_max * bw
         phi = _phi_series(a)
         e = 1.0 - a * phi
-        lb = x1 - (x1 - x0) * phi + (float(lpf[q]) - x0) * e
+        lb = x1 - (x1 - x0) * phi + (np.float64(lpf[q]) - x0) * e
         rf = float(ref[q]) - drift[q] * ((t1f - t_ref[q]) * 1e-6)
         diff = lb - rf
         ok = a_max * bwh <= frac and a < 0.5 and noise_next[q] > t1f and diff < cpos[q] and diff > -cneg[q]

@@ -42,3 +42,44 @@ def test_exp_neg_both_signs():
     got = _apply(2, a)
     ref = np.exp(-a)
     assert np.all(np.abs(got - ref) <= 4e-16 * ref + 1e-300)
+
+
+def test_passes_filter_in_float64_like_the_walk():
+    """The vectorised passes' filter step of a static pixel is x + (L0 - x) e^-a to float64 accuracy.
+
+    The state is float32; L0 - x0 of two float32 values is inexact in float32 when they are more than a
+    factor 2 apart (here -0.029 and -0.0031), which the passes once computed (numba's float() of a float32 is
+    a float32) while the walk did it in float64: the two then disagreed by ~1e-10.
+    """
+    n = 8
+    f32 = np.float32
+    i = np.full(n, 0.99686, f32)
+    x0 = np.full(n, -0.003147424, f32)  # values met in a paper scene, whose float32 difference is inexact
+    la = np.full(n, -0.029239774, f32)
+    x1 = x0.astype(np.float64)
+    knee, frac = 0.1, 1.0 / 3.0
+    bw = (float(i[0]) + knee) / (1.0 + knee)
+    zeros, far = np.zeros(n), np.full(n, np.inf)
+    band = np.full(n, 10.0, f32)
+    ref32, drift = np.zeros(n, f32), np.zeros(n, f32)
+
+    def expected(a: float, steps: int) -> float:
+        lv = float(la[0])
+        for _ in range(steps):
+            lv = float(x0[0]) + (lv - float(x0[0])) * math.exp(-a)
+        return lv
+
+    # one step, series range (a < 0.5): _single_tile and _pass_filter
+    a_max = 0.3
+    out = np.zeros(n)
+    K._single_tile(i, 1.0, knee, a_max, 1.0, 100.0, i, x0, la, x1, ref32, band, band, zeros, drift, far, out)
+    np.testing.assert_allclose(out, expected(a_max * bw, 1), rtol=0, atol=1e-13)
+    out = np.zeros(n)
+    K._pass_filter(i, 1.0, knee, a_max, 1.0, i, x0, la, x1, out)
+    np.testing.assert_allclose(out, expected(a_max * bw, 1), rtol=0, atol=1e-13)
+    # four sub-steps with the exponential (a >= 0.5 each)
+    dt, omega0 = 3.57e-3, 2 * math.pi * 383.0
+    out = np.zeros(n)
+    K._mt_0_4_f_e(i, 1.0, knee, dt, omega0, 1.0 / frac, 4, 0.0, 3570.0, i, x0, la, x1, ref32, band, band, zeros,
+                  drift, far, out)
+    np.testing.assert_allclose(out, expected(dt * omega0 / 4 * bw, 4), rtol=0, atol=1e-13)
