@@ -716,11 +716,12 @@ def _pass_ok(s_lb, s_ok):
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
                 i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
-                s_x1, s_dn, n, cap, base, buf_t, buf_pix, buf_p):
+                s_x1, s_dn, s_lw, n, cap, base, buf_t, buf_pix, buf_p):
     """Walk the pixels ``s_idx[j0:j1]`` through the interval event by event; return (buffer fill, stop).
 
     ``s_dn[jj]`` is the drift after the next event of pixel ``s_idx[jj]`` (:func:`_next_drifts`), used at
-    its first event in the interval; later ones draw theirs here.
+    its first event in the interval; later ones draw theirs here. ``s_lw[j, jj]`` is its filtered signal at
+    the end of sub-step ``j`` (:func:`_walk_chains`, in frames with sub-steps; ``s_lw[8, jj]`` 1 where set).
 
     ``stop`` is -1 when all were walked, else the position in ``s_idx`` of the pixel whose events did not
     fit: nothing of that pixel is written (its state and events stay as they were; the fill returned is
@@ -760,6 +761,7 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
         x0 = float(x_prev[p]) if filt else la
         nseg = 1
         inv_n = 1.0
+        av = False
         if filt and a_max > frac:  # a frame with sub-steps: _multi_tile's arithmetic
             bwh = (max(i0, i1) + knee) * inv1k
             nsegf = _n_substeps(a_max * (bwh if bwh < 1.0 else 1.0), inv_frac, max_sub)
@@ -770,7 +772,8 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
                 e, phi = _filter_coeffs(a_max * (bw if bw < 1.0 else 1.0))
                 lb = x1 - (x1 - x0) * phi + (la - x0) * e
             else:
-                lb = la  # computed per segment below
+                lb = la  # per segment below (from _walk_chains)
+                av = s_lw[8, jj] > 0.0
         elif filt:
             e, phi = _filter_coeffs(a_max * _bandwidth(0.5 * (i0 + i1), knee))
             lb = x1 - (x1 - x0) * phi + (la - x0) * e
@@ -813,10 +816,13 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
                 ta = j * h
                 tb = dt if last else (j + 1) * h
                 xb = x1 if last else x0 + dxn * float(j + 1)
-                bw = bw0 + bws * (j + 0.5)
-                bw = bw if bw < 1.0 else 1.0
-                e, phi = _filter_coeffs(hw * bw)
-                lb = xb - (xb - xa) * phi + (la - xa) * e
+                if av:
+                    lb = s_lw[j, jj]
+                else:
+                    bw = bw0 + bws * (j + 0.5)
+                    bw = bw if bw < 1.0 else 1.0
+                    e, phi = _filter_coeffs(hw * bw)
+                    lb = xb - (xb - xa) * phi + (la - xa) * e
             if not pend:  # bring the reference to the segment start
                 rf -= d * (ta - tcur)
                 tcur = ta
@@ -911,6 +917,112 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
     return n, -1
 
 
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _chain_step(j, nsegf, hw, x0, dxn, x1, bw0, bws, la, xa):
+    """Sub-step ``j`` (a constant, ``nsegf >= 2``) of the walk's filter: (signal and input at its end), branch-free.
+
+    :func:`_filter_coeffs` with both branches evaluated and one selected: the same values as the walk's.
+    """
+    act = j < nsegf
+    last = j + 1 == nsegf
+    xb = x1 if last else x0 + dxn * (j + 1)
+    bw = bw0 + bws * (j + 0.5)
+    bw = bw if bw < 1.0 else 1.0
+    a = hw * bw
+    phi = _phi_series(a)
+    e = 1.0 - a * phi
+    ex = _exp_neg(a)
+    small = a < 0.5
+    e = e if small else ex
+    phi = phi if small else (1.0 - ex) / a
+    lb = xb - (xb - xa) * phi + (la - xa) * e
+    return lb, (lb if act else la), (xb if act else xa)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _chains4(j0, fr, ip, xp, lp, x1s, scale, knee, dt, omega0, inv_frac, max_sub, o0, o1, o2, o3, ov):
+    """Sub-steps ``j0`` to ``j0 + 3`` (``j0`` a constant) of the walk's filter, pixels gathered contiguously.
+
+    ``o0..o3[q]`` = the filtered signal at the end of those sub-steps (where below the pixel's count); the
+    signal before sub-step ``j0`` is ``lp`` (``lpf`` for ``j0 = 0``, the previous call's ``o3`` after). ``ov``
+    = 1 where the pixel's count is at most ``j0 + 4``. One-dimensional contiguous arrays only: LLVM
+    vectorises this loop then (not with rows of a 2-D array).
+    """
+    inv1k = 1.0 / (1.0 + knee)
+    a_max = dt * omega0
+    for q in range(fr.shape[0]):
+        i1 = fr[q] * scale
+        i1 = i1 if i1 > 0.0 else 0.0
+        i0 = ip[q]
+        x0 = xp[q]
+        x1 = x1s[q]
+        ih = i0 if i0 > i1 else i1
+        bwh = (ih + knee) * inv1k
+        bwh = bwh if bwh < 1.0 else 1.0
+        nsegf = _n_substeps(a_max * bwh, inv_frac, max_sub)
+        inv_n = 1.0 / nsegf
+        h = dt * inv_n
+        hw = h * omega0
+        dxn = (x1 - x0) * inv_n
+        bw0 = (i0 + knee) * inv1k
+        bws = ((i1 - i0) * inv_n) * inv1k
+        la = lp[q]
+        xa = x0 + dxn * j0 if j0 > 0 else x0
+        lb, la, xa = _chain_step(j0, nsegf, hw, x0, dxn, x1, bw0, bws, la, xa)
+        o0[q] = lb
+        lb, la, xa = _chain_step(j0 + 1, nsegf, hw, x0, dxn, x1, bw0, bws, la, xa)
+        o1[q] = lb
+        lb, la, xa = _chain_step(j0 + 2, nsegf, hw, x0, dxn, x1, bw0, bws, la, xa)
+        o2[q] = lb
+        lb, la, xa = _chain_step(j0 + 3, nsegf, hw, x0, dxn, x1, bw0, bws, la, xa)
+        o3[q] = lb
+        ov[q] = 1.0 if nsegf <= j0 + 4 else 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _chains_0(fr, ip, xp, lp, x1s, scale, knee, dt, omega0, inv_frac, max_sub, o0, o1, o2, o3, ov):
+    """:func:`_chains4` for sub-steps 0 to 3."""
+    _chains4(0, fr, ip, xp, lp, x1s, scale, knee, dt, omega0, inv_frac, max_sub, o0, o1, o2, o3, ov)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _chains_4(fr, ip, xp, lp, x1s, scale, knee, dt, omega0, inv_frac, max_sub, o0, o1, o2, o3, ov):
+    """:func:`_chains4` for sub-steps 4 to 7."""
+    _chains4(4, fr, ip, xp, lp, x1s, scale, knee, dt, omega0, inv_frac, max_sub, o0, o1, o2, o3, ov)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+def _walk_chains(s_idx, j0, j1, frame, prm, dt, i_prev, x_prev, lpf, s_x1, s_g, s_lw):
+    """``s_lw[j, jj]``: the signal at the end of sub-step ``j`` of each pixel ``s_idx[jj]`` to walk.
+
+    What the walk computes per segment (in frames with sub-steps), made here for all its pixels at once:
+    gathered into ``s_g[3:8]``, then vectorised (:func:`_chains4`, up to 8 sub-steps), instead of one
+    dependent chain of coefficients (series or exponential, a division) per segment in the scalar walk.
+    ``s_lw[8, jj]`` is 1 where the pixel's count of sub-steps was covered.
+    """
+    for jj in range(j0, j1):
+        p = s_idx[jj]
+        s_g[3, jj] = frame[p]
+        s_g[4, jj] = i_prev[p]
+        s_g[5, jj] = x_prev[p]
+        s_g[6, jj] = lpf[p]
+        s_g[7, jj] = s_x1[p]
+    scale = prm[0]
+    knee = prm[1]
+    omega0 = prm[3]
+    inv_frac = 1.0 / prm[4]
+    max_sub = int(prm[5])
+    fr = s_g[3, j0:j1]
+    ip = s_g[4, j0:j1]
+    xp = s_g[5, j0:j1]
+    x1 = s_g[7, j0:j1]
+    _chains_0(fr, ip, xp, s_g[6, j0:j1], x1, scale, knee, dt, omega0, inv_frac, max_sub, s_lw[0, j0:j1],
+              s_lw[1, j0:j1], s_lw[2, j0:j1], s_lw[3, j0:j1], s_lw[8, j0:j1])
+    if max_sub > 4:
+        _chains_4(fr, ip, xp, s_lw[3, j0:j1], x1, scale, knee, dt, omega0, inv_frac, max_sub, s_lw[4, j0:j1],
+                  s_lw[5, j0:j1], s_lw[6, j0:j1], s_lw[7, j0:j1], s_lw[8, j0:j1])
+
+
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def _next_drifts(s_idx, j0, j1, key, leak_rate, cpos, ev_count, jitter, s_dn, s_g):
     """``s_dn[jj]`` = the drift after the next event of each pixel ``s_idx[jj]`` to walk (jj in [j0, j1)).
@@ -994,7 +1106,7 @@ def _passes(fr, t0_us, t1_us, prm, cpos, cneg, i_prev, x_prev, lpf, ref, t_ref, 
 def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
                i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
                block_lo, block_hi, block_frame, block_start, phase, cap, buf_t, buf_pix, buf_p, block_n,
-               frame_end, s_x1, s_lb, s_ok, s_idx, s_dn, s_g):
+               frame_end, s_x1, s_lb, s_ok, s_idx, s_dn, s_g, s_lw):
     """Advance the pixel blocks ``blocks`` through the frames of a chunk (``frames`` T x n_pixels).
 
     Frame ``k`` covers the interval ``(times[k], times[k + 1]]``. A block is a contiguous range of pixels
@@ -1038,9 +1150,12 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
                 nw += 1 - s_ok[q]
             if prm[11] > 0.0:
                 _next_drifts(s_idx, lo, nw, key, leak_rate, cpos, ev_count, prm[9], s_dn, s_g)
+            dt = (t1_us - t0_us) * 1e-6
+            if prm[3] > 0.0 and dt * prm[3] > prm[4]:  # a frame with sub-steps
+                _walk_chains(s_idx, lo, nw, frame, prm, dt, i_prev, x_prev, lpf, s_x1, s_g, s_lw)
             n, stop = _walk_pixels(s_idx, lo, nw, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_rate, noise_rate,
                                    p_on, pflags, i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next,
-                                   noise_count, ev_count, s_x1, s_dn, n, cap, base, buf_t, buf_pix, buf_p)
+                                   noise_count, ev_count, s_x1, s_dn, s_lw, n, cap, base, buf_t, buf_pix, buf_p)
             if stop >= 0:  # the buffer is full: resume at that pixel in the next call
                 block_start[b] = s_idx[stop]
                 break
