@@ -83,3 +83,57 @@ def test_passes_filter_in_float64_like_the_walk():
     K._mt_0_4_f_e(i, 1.0, knee, dt, omega0, 1.0 / frac, 4, 0.0, 3570.0, i, x0, la, x1, ref32, band, band, zeros,
                   drift, far, out)
     np.testing.assert_allclose(out, expected(dt * omega0 / 4 * bw, 4), rtol=0, atol=1e-13)
+
+
+@njit(cache=False, fastmath=K._FM, error_model="numpy")
+def _drifts_as_the_walk(idx, key, leak_rate, cpos, ev_count, jitter):
+    out = np.empty(idx.shape[0])
+    for jj in range(idx.shape[0]):
+        p = idx[jj]
+        cp = float(cpos[p])  # the walk's argument types (a float32: numba's float() keeps it)
+        out[jj] = K._leak_drift(key, p, np.int64(ev_count[p]) + 1, leak_rate[p], cp, jitter)
+    return out
+
+
+def test_walk_preparations_match_the_draws_and_the_pass_bit_for_bit():
+    """The walk loads what _next_drifts and _walk_chains computed beforehand: they must be its own values.
+
+    Drifts: equal to ``_leak_drift`` at the pixel's next event (jitter on and off, a pixel without leak).
+    Filter: the signal after the last sub-step equals the vectorised pass's (``_mt_0_4_f_e``), which the
+    walk reproduces operation for operation, on pixels with differing intensities and counts.
+    """
+    rng = np.random.default_rng(3)
+    n = 300
+    idx = np.sort(rng.choice(2 * n, n, replace=False)).astype(np.int32)
+    m = 2 * n
+    rate = rng.uniform(0.1, 1.0, m).astype(np.float32)
+    rate[idx[5]] = 0.0
+    cpos = rng.uniform(0.1, 0.3, m).astype(np.float32)
+    evc = rng.integers(0, 50, m).astype(np.uint32)
+    key = np.uint64(0x1234567)
+    for jitter in (0.0, 0.3):
+        dn = np.zeros(m)
+        K._next_drifts(idx, 0, n, key, rate, cpos, evc, jitter, dn, np.zeros((8, m)))
+        assert np.array_equal(dn[:n], _drifts_as_the_walk(idx, key, rate, cpos, evc, jitter))
+    f32 = np.float32
+    fr = rng.uniform(0.0, 1.3, m).astype(f32)
+    ip = (fr * rng.uniform(0.8, 1.2, m)).astype(f32)
+    xp = np.log(np.maximum(ip, 1e-3)).astype(f32)
+    lp = (xp * rng.uniform(2.5, 10.0, m) - 0.01).astype(f32)  # > 2x apart: L0 - x0 inexact in float32
+    x1 = np.log(np.maximum(fr, 1e-3)).astype(np.float64)
+    knee, dt, omega0 = 0.078, 3.57e-3, 2 * math.pi * 383.0
+    prm = np.zeros(len(K.PRM))
+    prm[K.PRM["scale"]], prm[K.PRM["knee"]], prm[K.PRM["omega0"]] = 1.0, knee, omega0
+    prm[K.PRM["substep_frac"]], prm[K.PRM["max_substeps"]] = 1.0 / 3.0, 4
+    lw = np.zeros((9, m))
+    K._walk_chains(idx, 0, n, fr, prm, dt, ip, xp, lp, x1, np.zeros((8, m)), lw)
+    wide = np.full(n, 1e3, f32)
+    lb = np.zeros(n)
+    K._mt_0_4_f_e(fr[idx], 1.0, knee, dt, omega0, 3.0, 4, 0.0, 3570.0, ip[idx], xp[idx], lp[idx], x1[idx],
+                  np.zeros(n, f32), wide, wide, np.zeros(n), np.zeros(n, f32), np.full(n, np.inf), lb)
+    bw = np.minimum((np.maximum(fr[idx], ip[idx]).astype(np.float64) + knee) / (1 + knee), 1.0)
+    count = np.clip(np.ceil(dt * omega0 * bw * 3.0), 1, 4).astype(int)
+    assert set(count.tolist()) >= {2, 4} and np.all(lw[8, :n] == 1.0)
+    multi = count >= 2  # the walk uses the chains for pixels with sub-steps
+    last = lw[count - 1, np.arange(n)]
+    assert np.array_equal(last[multi], lb[multi])
