@@ -1028,9 +1028,10 @@ def _next_drifts(s_idx, j0, j1, key, leak_rate, cpos, ev_count, jitter, s_dn, s_
     """``s_dn[jj]`` = the drift after the next event of each pixel ``s_idx[jj]`` to walk (jj in [j0, j1)).
 
     The same draw as the walk's :func:`_leak_drift` at that event (the same operations, without its
-    branches), made here for all the pixels at once: gathered into ``s_g`` (float64, 3 x n), then one
-    vectorised loop, instead of one dependent ~200-cycle chain (two hashes, log, sqrt, cos, exp) at each
-    event inside the walk.
+    branches), made here for all the pixels at once: gathered into ``s_g`` (float64, rows 0-2), then one
+    loop of independent iterations that the processor overlaps (65 -> 23 ns a draw; the 64-bit hash keeps
+    it scalar on AVX2), instead of one dependent ~200-cycle chain (two hashes, log, sqrt, cos, exp) at
+    each first event inside the walk.
     """
     for jj in range(j0, j1):
         p = s_idx[jj]
@@ -1042,7 +1043,7 @@ def _next_drifts(s_idx, j0, j1, key, leak_rate, cpos, ev_count, jitter, s_dn, s_
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
 def _draw_drifts(pix, key, rate, thr, ec, jitter, out):
-    """``out = _leak_drift(key, pix, ec, rate, thr, jitter)`` elementwise, branch-free (vectorisable)."""
+    """``out = _leak_drift(key, pix, ec, rate, thr, jitter)`` elementwise, without branches."""
     for q in range(pix.shape[0]):
         # a float32 product, as in the walk (numba's float() of a float32 stays float32)
         d = np.float32(rate[q]) * np.float32(thr[q])
