@@ -435,6 +435,21 @@ def _n_substeps(amax, inv_frac, max_sub):
     return n if n > 1.0 else 1.0
 
 
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _substeps(i0, i1, knee, inv1k, a_max, dt, omega0, inv_frac, max_sub):
+    """(count, its reciprocal, length, exponent at full bandwidth) of a pixel's sub-steps over (I0, I1).
+
+    One place for the sub-step pass and the walk's preparation, which must agree bit for bit.
+    """
+    ih = i0 if i0 > i1 else i1
+    bwh = (ih + knee) * inv1k
+    bwh = bwh if bwh < 1.0 else 1.0
+    nsegf = _n_substeps(a_max * bwh, inv_frac, max_sub)
+    inv_n = 1.0 / nsegf
+    h = dt * inv_n
+    return nsegf, inv_n, h, h * omega0
+
+
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def _seg(j, use_exp, nsegf, a1, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp, cn, ok):
     """Sub-step ``j`` (a constant) of one pixel's filter (a no-op when ``j >= nsegf``); see :func:`_multi_tile`.
@@ -492,13 +507,7 @@ def _multi_tile(j0, slots, final, use_exp, frame, scale, knee, dt, omega0, inv_f
         x0 = np.float64(x_prev[q])
         x1 = s_x1[q]
         la = s_lb[q] if j0 > 0 else np.float64(lpf[q])
-        ih = i0 if i0 > i1 else i1
-        bwh = (ih + knee) * inv1k
-        bwh = bwh if bwh < 1.0 else 1.0
-        nsegf = _n_substeps(a_max * bwh, inv_frac, max_sub)
-        inv_n = 1.0 / nsegf
-        h = dt * inv_n
-        hw = h * omega0
+        nsegf, inv_n, h, hw = _substeps(i0, i1, knee, inv1k, a_max, dt, omega0, inv_frac, max_sub)
         d = float(drift[q])
         rf0 = float(ref[q]) - d * ((t0f - t_ref[q]) * 1e-6)
         dh = d * h
@@ -956,13 +965,7 @@ def _chains4(j0, fr, ip, xp, lp, x1s, scale, knee, dt, omega0, inv_frac, max_sub
         i0 = ip[q]
         x0 = xp[q]
         x1 = x1s[q]
-        ih = i0 if i0 > i1 else i1
-        bwh = (ih + knee) * inv1k
-        bwh = bwh if bwh < 1.0 else 1.0
-        nsegf = _n_substeps(a_max * bwh, inv_frac, max_sub)
-        inv_n = 1.0 / nsegf
-        h = dt * inv_n
-        hw = h * omega0
+        nsegf, inv_n, h, hw = _substeps(i0, i1, knee, inv1k, a_max, dt, omega0, inv_frac, max_sub)
         dxn = (x1 - x0) * inv_n
         bw0 = (i0 + knee) * inv1k
         bws = ((i1 - i0) * inv_n) * inv1k
