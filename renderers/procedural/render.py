@@ -142,16 +142,21 @@ def build_scene(mi: Any, world: World, *, height: int, sky: SunSky | None = None
 
 
 def _sensor(mi: Any, height: int, band: tuple[int, int] | None = None) -> dict:
-    """The sensor of an ``height x 2 height`` film; ``band = (row0, rows)`` crops it to those rows."""
-    film: dict[str, Any] = {"type": "hdrfilm", "width": 2 * int(height), "height": int(height),
+    """The sensor of an ``height x 2 height`` film; ``band = (row0, rows)``: of those rows only.
+
+    A band is a film of its own (``rows x 2 height``) whose sensor maps it into the full film
+    (:mod:`renderers.procedural.sensor`), not a cropped film: a crop offset is a literal in Mitsuba's
+    kernels, so every band would compile its own.
+    """
+    rows = int(height) if band is None else int(band[1])
+    film: dict[str, Any] = {"type": "hdrfilm", "width": 2 * int(height), "height": rows,
                             "rfilter": {"type": "box"}, "pixel_format": "rgb", "sample_border": False}
-    sampler = "multijitter"
+    desc: dict[str, Any] = {"type": register_spherical_sensor(mi), "film": film,
+                            "sampler": {"type": "multijitter", "sample_count": 1}}
     if band is not None:
-        film.update(crop_offset_x=0, crop_offset_y=int(band[0]), crop_width=2 * int(height),
-                    crop_height=int(band[1]))
-        sampler = register_band_sampler(mi)
-    return {"type": register_spherical_sensor(mi), "film": film,
-            "sampler": {"type": sampler, "sample_count": 1}}
+        desc.update(band_row0=int(band[0]), full_height=int(height))
+        desc["sampler"]["type"] = register_band_sampler(mi)
+    return desc
 
 
 def band_rows(height: int, max_band_pixels: int) -> int:
@@ -201,15 +206,17 @@ def _render(mi: Any, scene: Any, sensor: Any, integrator: Any, spp: int, seed: i
     A row-band sensor (:func:`_sensor` with ``band``) gives the band's rows of the full film's render: the
     passes are those of the full film and the sampler's streams are shifted to the band's first sample.
     """
-    film = sensor.film()
-    size, crop_offset = film.size(), film.crop_offset()
-    passes = _passes(spp, int(size[0]) * int(size[1]), max_samples_per_pass)
-    banded = int(film.crop_size()[1]) != int(size[1])
+    size = sensor.film().size()
+    row0 = int(getattr(sensor, "band_row0", -1))
+    full = (int(size[0]), int(size[1]) if row0 < 0 else int(sensor.full_height))
+    passes = _passes(spp, full[0] * full[1], max_samples_per_pass)
     acc: np.ndarray | None = None
     for i, k in enumerate(passes):
         pass_seed = int(np.random.SeedSequence([seed & 0xFFFFFFFF, i]).generate_state(1)[0])
-        if banded:
-            sensor.sampler().offset = int(crop_offset[1]) * int(size[0]) * k
+        if row0 >= 0:
+            sampler = sensor.sampler()
+            sampler.offset = row0 * full[0] * k
+            sampler.band = (row0, full[0])
         img = np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=k, seed=pass_seed),
                        dtype=np.float32, copy=True)  # own the memory: Mitsuba's tensor is freed here
         if len(passes) > 1:

@@ -12,11 +12,14 @@ rotation: x right, y down, z forward), is
 the inverse of ``phi = atan2(d_x, d_z)``, ``theta = asin(d_y)`` (positive down). Scene geometry is built in
 that frame (the ground is at +y) with the camera at the origin.
 
-Row bands (memory): a film cropped to rows ``[r0, r0 + h)`` with ``h`` a power of two and ``r0`` a multiple
-of ``h`` renders exactly the pixels of the uncropped film. Mitsuba hands the sensor crop-relative positions
-``s_y = p_y / h - r0 / h`` (exact in that case), which the sensor maps back to ``p_y * (1 / H)`` bit for bit,
-and :func:`register_band_sampler`'s sampler (a ``multijitter`` whose random streams are those of the
-sample's index in the full film) draws the same numbers as the full-film render.
+Row bands (memory): rows ``[r0, r0 + h)`` of the film, ``h`` a power of two and ``r0`` a multiple of ``h``,
+render as a film of their own (``h`` rows, sensor properties ``band_row0 = r0`` and ``full_height = H``) and
+give exactly the pixels of the whole film. Mitsuba hands the sensor band positions ``s_y = p'_y / h``, which
+it maps back to ``(s_y + r0 / h) h (1 / H)`` with ``r0 / h`` an opaque value: one compiled kernel serves
+every band (a cropped film would bake its crop offset into each band's kernel as a literal, one
+compilation of ~1.4 s each). :func:`register_band_sampler`'s sampler draws the full film's random streams
+for the band's lanes and rounds the film position sample ``dy`` as the full film's ``p_y = row + dy`` is
+rounded (``dy' = fl(row + dy) - row``), so that ``p'_y = (row - r0) + dy'`` is ``p_y - r0`` exactly.
 """
 
 from __future__ import annotations
@@ -65,15 +68,17 @@ def register_spherical_sensor(mi: Any) -> str:
         def __init__(self, props: Any) -> None:
             super().__init__(props)
             self._origin = mi.ScalarPoint3f(0.0, 0.0, 0.0)
+            #: first row of the band in the full film (-1: the film is the whole panorama)
+            self.band_row0 = int(props.get("band_row0", -1))
+            self.full_height = int(props.get("full_height", 0))
 
         def _ray(self, time: Any, sample2: Any) -> Any:
-            film = self.film()
-            off, crop, size = film.crop_offset(), film.crop_size(), film.size()
             y = sample2.y
-            if int(crop.y) != int(size.y) or int(off.y):  # a row band: back to full-film coordinates
+            if self.band_row0 >= 0:  # a row band: back to full-film coordinates
+                rows = int(self.film().size().y)
                 # the band's index opaque: one compiled kernel for every band (a literal made one each)
-                y = (y + dr.opaque(mi.Float, float(int(off.y) // int(crop.y)))) * float(int(crop.y))
-                y = y * float(np.float32(1.0) / np.float32(int(size.y)))
+                y = (y + dr.opaque(mi.Float, float(self.band_row0 // rows))) * float(rows)
+                y = y * float(np.float32(1.0) / np.float32(self.full_height))
             phi = (sample2.x - 0.5) * dr.two_pi
             theta = (y - 0.5) * dr.pi
             st, ct = dr.sincos(theta)
@@ -107,6 +112,12 @@ def register_band_sampler(mi: Any) -> str:
     full film's wavefront), so that a row band reproduces the full render's pixels exactly. It re-derives
     Mitsuba's ``PCG32Sampler`` seeding (TEA of seed and lane) and per-pixel permutation seed for the
     shifted lanes and writes them into an inner Mitsuba ``multijitter``, which draws the samples.
+
+    With ``band = (row0, width)`` (a band film of that width whose first row is ``row0`` in the full film)
+    the first 2-D sample after ``seed`` (Mitsuba's film position sample) has its ``y`` rounded as the full
+    film rounds ``row + y`` (see the module notes); the lanes' rows follow Mitsuba's wavefront order
+    (lane / samples per pixel / width). The band path is traced the same way for every band, the first
+    included, and its values (offset, rows) are opaque: one kernel for all bands.
     """
     variant = mi.variant()
     if variant in _registered_sampler:
@@ -121,7 +132,9 @@ def register_band_sampler(mi: Any) -> str:
             count = int(props.get("sample_count", 4))
             self.inner = mi.load_dict({"type": "multijitter", "sample_count": count})
             self.offset = 0
+            self.band: tuple[int, int] | None = None
             self.spw = 0  # samples per wavefront; 0: the sample count (what Mitsuba's JIT render uses)
+            self._rows: Any = None  # the full-film row of each lane until the position sample is drawn
             mi.Sampler.set_sample_count(self, count)
 
         def set_sample_count(self, spp: int) -> None:
@@ -139,11 +152,16 @@ def register_band_sampler(mi: Any) -> str:
             self.inner.set_samples_per_wavefront(spw_)
             mi.Sampler.seed(self, seed, wavefront_size)
             self.inner.seed(seed, wavefront_size)
-            if not self.offset:
+            self._rows = None
+            if not self.offset and self.band is None:
                 return
             seed = mi.UInt32(seed)
             dr.make_opaque(seed)  # a literal seed would compile a kernel per pass and per world
-            idx = dr.arange(mi.UInt32, wavefront_size) + dr.opaque(mi.UInt32, self.offset)
+            lane = dr.arange(mi.UInt32, wavefront_size)
+            if self.band is not None:
+                row0, width = self.band
+                self._rows = mi.Float(lane // dr.opaque(mi.UInt32, spw_) // width + dr.opaque(mi.UInt32, row0))
+            idx = lane + dr.opaque(mi.UInt32, self.offset)
             v0, v1 = mi.sample_tea_32(dr.opaque(mi.UInt32, 0) + seed, idx)  # base seed 0 (the default)
             rng = mi.PCG32()
             rng.seed(mi.UInt64(v0), mi.UInt64(v1))
@@ -165,7 +183,11 @@ def register_band_sampler(mi: Any) -> str:
             return self.inner.next_1d(active)
 
         def next_2d(self, active: Any = True) -> Any:
-            return self.inner.next_2d(active)
+            v = self.inner.next_2d(active)
+            if self._rows is None:
+                return v
+            rows, self._rows = self._rows, None
+            return mi.Point2f(v.x, (rows + v.y) - rows)  # plain IEEE float ops in Dr.Jit's LLVM IR
 
         def advance(self) -> None:
             mi.Sampler.advance(self)
@@ -175,7 +197,7 @@ def register_band_sampler(mi: Any) -> str:
             self.inner.schedule_state()
 
         def to_string(self) -> str:
-            return f"BandSampler[offset={self.offset}]"
+            return f"BandSampler[offset={self.offset}, band={self.band}]"
 
     mi.register_sampler(SAMPLER_NAME, lambda props: BandSampler(props))
     _registered_sampler.add(variant)

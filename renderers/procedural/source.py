@@ -80,8 +80,9 @@ class ProceduralConfig:
     ``y_white`` absorbs it). The trade-off: indirect light (sky occlusion, bounce light, lamp shadows) is
     only as sharp as ``lighting_height`` (512 rows = 2.8 px/deg, the GT resolution); 1024 rows would
     cost about 4x that pass. Peak memory of a 2048-row render (whole process, fresh subprocess): 1.1-1.35 GiB
-    RSS, was 2.4-2.65 GiB before the full-resolution pass was rendered in 512-row bands (bit-identical pixels;
-    the bands cost 1-5 s more, one kernel compilation each).
+    RSS, was 2.4-2.65 GiB before the full-resolution pass was rendered in 512-row bands (bit-identical pixels,
+    one kernel compilation for all the bands: a new world builds ~4.9 s of kernels, ~9 s when each band
+    compiled its own).
 
     Attributes:
         height: panorama rows H (width 2H). 2048 gives sensor views no blurrier than a 640 x 480 sensor

@@ -330,6 +330,41 @@ def test_row_bands_give_identical_pixels() -> None:
     assert not np.array_equal(one, other)
 
 
+def test_every_row_band_runs_the_same_compiled_kernels(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The bands of the full-resolution pass trace identical kernels (one compilation for all of them).
+
+    A cropped film would bake each band's crop offset into its kernels as a literal: a compilation per band
+    (~1.4 s each at 2048 rows) in every new world.
+    """
+    import drjit as dr
+
+    import renderers.procedural.render as R
+
+    src = ProceduralSource(height=48, lighting_height=12)
+    w = src.world(0, 3, family="street")
+    calls: list[set[str]] = []
+    inner = R._render
+
+    def spy(*args, **kwargs):  # the kernels each render call launches, by hash
+        dr.kernel_history()  # empties the history
+        out = inner(*args, **kwargs)
+        calls.append({k["hash"] for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT
+                      and k.get("operation_count", 0) > 200})
+        return out
+
+    monkeypatch.setattr(R, "_render", spy)
+    previous = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        R.render_world(w, height=48, spp=2, max_depth=3, seed=7, lighting_scale=4, lighting_spp=4,
+                       max_band_pixels=2 * 48 * 16)  # three 16-row bands after the two lighting renders
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, previous)
+    bands = calls[-3:]
+    assert len(calls) == 5 and bands[0], calls
+    assert bands[1] == bands[0] and bands[2] == bands[0]
+
+
 def test_band_sampler_draws_the_full_wavefront_streams() -> None:
     from renderers.procedural.render import import_mitsuba
     from renderers.procedural.sensor import register_band_sampler
