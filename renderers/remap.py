@@ -7,6 +7,12 @@ DESIGN.md equirectangular coordinates (u, v), and sample the panorama bilinearly
 integer-centre pixel units. Sampling wraps across the phi = +-pi seam and reflects across the poles (the
 row "above" row 0 is row 0 at longitude + 180 deg), so there is no seam anywhere on the sphere.
 
+Precision: the rotation and the angles are float32 (eight pixels an AVX2 instruction), the pixel
+coordinates formed from them in float64, the bilinear blend in float32 (the panorama's own precision).
+Sample positions are within 2.5e-4 px of the exact ones on a 4096-column panorama (tests/renderers:
+random rotations and directions over the whole sphere; 1.4e-4 px in dvxplorer views): at one pixel of
+motion per frame, under 1 us of event time at a 3.5 ms frame spacing.
+
 Antialiasing: when the panorama is denser than the sensor samples it, point samples would alias. The
 renderer keeps a "rip-map" of each panorama: area-averaged (2 x 2 box) levels L of H / 2^L rows, each also
 reduced further in longitude only (k = 0, 1, ...: W / 2^(L + k) columns, pairs of columns averaged). A
@@ -202,23 +208,26 @@ def pad_level(level: np.ndarray) -> np.ndarray:
 
 @numba.njit(inline="always", fastmath=True, cache=True)
 def _sample(pyr, off, H, W, a, b):  # pragma: no cover - compiled
-    """Bilinear sample of a padded H x W level at unit-square equirect coordinates (a, b).
+    """Bilinear sample of a padded H x W level at longitude ``a`` and latitude ``b`` (radians, float32).
 
-    Pixel centres are at ((j + 0.5) / W, (i + 0.5) / H).
+    Pixel centres are at phi = ((j + 0.5) / W - 0.5) 2 pi, theta = ((i + 0.5) / H - 0.5) pi. The pixel
+    coordinates are formed in float64: float32 radians round by at most 8e-5 px at W = 4096, a float32
+    unit-square coordinate by 2.4e-4 px.
     """
-    u = a * W - 0.5
-    v = b * H - 0.5
+    u = np.float64(a) * (W * _INV_2PI64) + (0.5 * W - 0.5)
+    v = np.float64(b) * (H * _INV_PI64) + (0.5 * H - 0.5)
     xf = math.floor(u)
     yf = math.floor(v)
-    fx = u - xf
-    fy = v - yf
+    fx = np.float32(u - xf)
+    fy = np.float32(v - yf)
     xi = min(max(int(xf) + 1, 0), W)
     yi = min(max(int(yf) + 1, 0), H)
     stride = W + 2
     base = off + yi * stride + xi
-    top = (1.0 - fx) * pyr[base] + fx * pyr[base + 1]
-    bot = (1.0 - fx) * pyr[base + stride] + fx * pyr[base + stride + 1]
-    return (1.0 - fy) * top + fy * bot
+    one = np.float32(1.0)
+    top = (one - fx) * pyr[base] + fx * pyr[base + 1]
+    bot = (one - fx) * pyr[base + stride] + fx * pyr[base + stride + 1]
+    return np.float64((one - fy) * top + fy * bot)  # the blends of levels downstream in float64, as before
 
 
 @numba.njit(inline="always", fastmath=True, cache=True)
@@ -236,27 +245,28 @@ def _sample_level(pyr, offs, hs, ws, kmax, nk, L, kx, a, b):  # pragma: no cover
     return val
 
 
-# atan(a) = a * P(a^2) on [0, 1], near-minimax fit (max error 1.4e-10 rad, 2e-7 px at W = 8192). A
-# polynomial instead of libm's atan2 / asin lets LLVM vectorise the coordinate loop (about 10x faster).
+# atan(a) = a * P(a^2) on [0, 1] in float32, a near-minimax fit (max error 1.1e-7 rad evaluated in float32,
+# 7e-5 px at W = 4096; the float32 coordinate itself is exact to 2^-24, 2.4e-4 px there). A polynomial
+# instead of libm's atan2 / asin lets LLVM vectorise the coordinate loop, float32 eight lanes at a time.
 # Module-level floats are compile-time constants for numba.
-_C0, _C1, _C2, _C3 = 0.9999999966733465, -0.333333020936595, 0.19999129859020137, -0.14274432571078152
-_C4, _C5, _C6, _C7 = 0.1102865292176563, -0.08713865059747261, 0.06541386132888784, -0.04208818912672554
-_C8, _C9, _C10 = 0.020467892479414728, -0.00639479043673731, 0.0009375620563222209
-_HALF_PI = 0.5 * math.pi
-_PI = math.pi
-_INV_2PI = 0.5 / math.pi
-_INV_PI = 1.0 / math.pi
+_F = np.float32
+_C0, _C1, _C2, _C3 = _F(0.9999993443489075), _F(-0.33329862356185913), _F(0.19946575164794922), _F(-0.1390867829322815)
+_C4, _C5, _C6, _C7 = _F(0.09642327576875687), _F(-0.055914171040058136), _F(0.021864276379346848), _F(-0.004054941702634096)
+_HALF_PI = _F(0.5 * math.pi)
+_PI = _F(math.pi)
+_INV_2PI64 = 0.5 / math.pi
+_INV_PI64 = 1.0 / math.pi
+_TINY = _F(1e-30)
 
 
 @numba.njit(inline="always", fastmath=True, cache=True)
 def _atan2(y, x):  # pragma: no cover - compiled
-    """atan2(y, x) in [-pi, pi] by the polynomial above (branch-free selects)."""
+    """atan2(y, x) in [-pi, pi] of float32 values by the polynomial above (branch-free selects)."""
     ax = abs(x)
     ay = abs(y)
-    a = min(ax, ay) / max(max(ax, ay), 1e-300)
+    a = min(ax, ay) / max(max(ax, ay), _TINY)
     s = a * a
-    p = ((((((((((_C10 * s + _C9) * s + _C8) * s + _C7) * s + _C6) * s + _C5) * s + _C4) * s + _C3) * s
-             + _C2) * s + _C1) * s + _C0)
+    p = (((((((_C7 * s + _C6) * s + _C5) * s + _C4) * s + _C3) * s + _C2) * s + _C1) * s + _C0)
     r = a * p
     r = _HALF_PI - r if ay > ax else r
     r = _PI - r if x < 0.0 else r
@@ -265,7 +275,10 @@ def _atan2(y, x):  # pragma: no cover - compiled
 
 @numba.njit(fastmath=True, cache=True)
 def _coords_row(bx_, by_, bz_, p0, w, r00, r01, r02, r10, r11, r12, r20, r21, r22, ua, va, ca):  # pragma: no cover
-    """Equirect coordinates (phi / 2pi + 0.5, theta / pi + 0.5) and cos(theta) of a row of rotated bearings."""
+    """Longitude phi, latitude theta (radians) and cos(theta) of a row of rotated bearings.
+
+    All float32 (bearings, rotation and outputs): eight pixels per AVX2 instruction.
+    """
     for col in range(w):
         p = p0 + col
         bx = bx_[p]
@@ -275,8 +288,8 @@ def _coords_row(bx_, by_, bz_, p0, w, r00, r01, r02, r10, r11, r12, r20, r21, r2
         dy = r10 * bx + r11 * by + r12 * bz
         dz = r20 * bx + r21 * by + r22 * bz
         c = math.sqrt(dx * dx + dz * dz)
-        ua[col] = _atan2(dx, dz) * _INV_2PI + 0.5
-        va[col] = _atan2(dy, c) * _INV_PI + 0.5
+        ua[col] = _atan2(dx, dz)
+        va[col] = _atan2(dy, c)
         ca[col] = c
 
 
@@ -318,9 +331,9 @@ def _render_kernel(pyr, offs, hs, ws, kmax, nk, bear, ell, lvl0, lfrac, thr, lev
     n = T * h
     nblk = (n + _ROWS_PER_TASK - 1) // _ROWS_PER_TASK
     for blk in numba.prange(nblk):
-        ua = np.empty(w)
-        va = np.empty(w)
-        ca = np.empty(w)
+        ua = np.empty(w, np.float32)
+        va = np.empty(w, np.float32)
+        ca = np.empty(w, np.float32)
         for k in range(blk * _ROWS_PER_TASK, min(n, (blk + 1) * _ROWS_PER_TASK)):
             t = k // h
             row = k - t * h
@@ -359,7 +372,7 @@ class RemapRenderer:
     """Views of a panorama through a camera, by exact per-pixel rays and antialiased bilinear sampling.
 
     Registry ``renderers`` / ``remap``. ``RemapRenderer(config)`` or ``RemapRenderer(**config_fields)``.
-    ``render`` is deterministic (each pixel is computed independently, in float64).
+    ``render`` is deterministic (each pixel is computed independently; see the module notes on precision).
 
     The panorama pyramid is cached by the identity of the panorama array and the camera's one level (plus a
     fingerprint of a sparse sample of its values): do not modify a panorama in place between calls and
@@ -473,7 +486,7 @@ class RemapRenderer:
         l0 = np.minimum(np.floor(level), n_levels - 1).astype(np.int64)
         frac = (level - l0).astype(np.float64)
         frac[l0 >= n_levels - 1] = 0.0
-        table = (np.ascontiguousarray(bear.reshape(-1, 3).T), ell.ravel().astype(np.float64), l0.ravel(),
+        table = (np.ascontiguousarray(bear.reshape(-1, 3).T, dtype=np.float32), ell.ravel().astype(np.float64), l0.ravel(),
                  frac.ravel(), thr.ravel().astype(np.float64))
         if len(self._tables) >= 8:
             self._tables.pop(next(iter(self._tables)))
@@ -537,7 +550,7 @@ class RemapRenderer:
             numba.set_num_threads(min(self.config.threads, numba.config.NUMBA_NUM_THREADS))
         try:
             _render_kernel(flat, offs, hs, ws, kmax, nk, bear, ell, l0, frac, thr, lev, self._plain_rows,
-                           star is not None, R, h, w, out)
+                           star is not None, R.astype(np.float32), h, w, out)
         finally:
             if self.config.threads:
                 numba.set_num_threads(previous)

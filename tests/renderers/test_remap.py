@@ -266,3 +266,31 @@ def test_equirect_helpers_roundtrip():
     # sanity of the geometry contract the renderer relies on (pixel-centre convention)
     d = equirect_to_dir(np.array([64.0]), np.array([32.0]), 64, 128)
     np.testing.assert_allclose(d, [[0.0, 0.0, 1.0]], atol=1e-12)
+
+
+def test_float32_angles_stay_within_the_stated_precision(rng):
+    """The kernel's float32 directions are within 2.5e-4 px (at 4096 columns) of float64 maths, everywhere.
+
+    Measured on the sphere: a longitude error counts times cos(latitude) (the columns' true spacing, as
+    the rip-map samples them), so the poles are included.
+    """
+    from renderers.remap import _coords_row
+
+    b = rng.normal(size=(3, 4096))
+    b[:, :8] = [[0, 0, 1, -1, 0, 0, 1e-9, 0], [1, -1, 0, 0, 0, 0, 1, 0.7], [0, 0, 0, 0, 1, -1, 0, -0.7]]  # poles, axes
+    b /= np.linalg.norm(b, axis=0)
+    b32 = np.ascontiguousarray(b, dtype=np.float32)
+    worst_phi = worst_theta = 0.0
+    for R in so3_exp(rng.normal(size=(6, 3))):
+        R32 = R.astype(np.float32)
+        phi, theta, cos = (np.empty(b.shape[1], np.float32) for _ in range(3))
+        _coords_row(b32[0], b32[1], b32[2], 0, b.shape[1], *R32.ravel(), phi, theta, cos)
+        d = R32.astype(np.float64) @ b32.astype(np.float64)  # the float32 inputs, exactly
+        c = np.hypot(d[0], d[2])
+        ref_phi = np.arctan2(d[0], d[2])
+        dphi = np.abs(np.angle(np.exp(1j * (phi - ref_phi))))  # across the seam
+        worst_phi = max(worst_phi, float((c * dphi).max()))
+        worst_theta = max(worst_theta, float(np.abs(theta - np.arctan2(d[1], c)).max()))
+        np.testing.assert_allclose(cos, c, atol=3e-7)
+    px = 4096 / (2 * np.pi)
+    assert worst_phi * px < 2.5e-4 and worst_theta * px < 2.5e-4, (worst_phi * px, worst_theta * px)
