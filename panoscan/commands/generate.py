@@ -21,6 +21,7 @@ import json
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 
 from panoscan.commands._out import emit, say, table
 from panoscan.execution import current_threads, threads_limited, worker_threads
@@ -151,6 +152,34 @@ def _profile_table(recs: list[dict]) -> str:
     return head + "\n" + table(rows, ["stage", "seconds/scene", "share"])
 
 
+@contextlib.contextmanager
+def _kernel_builds() -> Iterator[dict]:
+    """Count the Dr.Jit kernels the block compiles and those it loads from Dr.Jit's disk cache.
+
+    The dict is filled on exit (empty without Dr.Jit). A procedural world compiles kernels of its own; a
+    calibration whose world came from the disk cache did not pay that, which the dry run then says.
+    """
+    import importlib.util
+
+    out: dict = {}
+    if importlib.util.find_spec("drjit") is None:
+        yield out
+        return
+    import drjit as dr
+
+    previous = dr.flag(dr.JitFlag.KernelHistory)
+    dr.kernel_history()  # empties the history
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        yield out
+    finally:
+        jit = [h for h in dr.kernel_history() if h.get("type") == dr.KernelType.JIT]
+        dr.set_flag(dr.JitFlag.KernelHistory, previous)
+        built = [h for h in jit if not h.get("cache_hit")]
+        out.update(compiled=len(built), from_disk_cache=sum(1 for h in jit if h.get("cache_hit") and h.get("cache_disk")),
+                   compile_seconds=sum(h.get("codegen_time", 0.0) + h.get("backend_time", 0.0) for h in built) / 1e3)
+
+
 def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
     import numpy as np
 
@@ -164,7 +193,8 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
         n_a = max(2, min(full, 240))
         n_b = max(1, n_a // 2)
         t0 = time.perf_counter()
-        rec_b = make_scene(cfg, 0, tmp, max_frames=n_b)  # makes the panorama (kept for the second cut)
+        with _kernel_builds() as kernels:
+            rec_b = make_scene(cfg, 0, tmp, max_frames=n_b)  # makes the panorama (kept for the second cut)
         rec_a = make_scene(cfg, 0, tmp, max_frames=n_a)
         calib_s = time.perf_counter() - t0
     per_frame_keys = ("render", "simulate", "write")
@@ -193,7 +223,7 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
         "estimated_seconds": total_s, "estimated_bytes": per_scene_b * cfg.n,
         "calibration_stages": rec_a["timings"], "calibration_stages_first": rec_b["timings"],
         "calibration_threads": threads or current_threads(),
-        "source_seconds_per_scene": fixed["source"],
+        "source_seconds_per_scene": fixed["source"], "kernels": kernels or None,
     }
     where = (f"calibrated in this process with the {threads} thread(s) each of the {k} tasks gets here; tasks "
              "running at once also share memory bandwidth, so treat it as a lower bound") if threads else (
@@ -205,9 +235,21 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
         f"{fixed['source']:.2f} s) = {per_scene_s:.1f} s of one task, {_size(per_scene_b)}",
         f"estimate for {cfg.n} scenes on {k} parallel task(s): {_duration(total_s)}, "
         f"{_size(per_scene_b * cfg.n)} ({where})",
-    ])
+    ] + _kernel_note(kernels))
     emit(args, data, text)
     return 0
+
+
+def _kernel_note(kernels: dict) -> list[str]:
+    """What the calibration's panorama paid in Dr.Jit kernel builds, which every new world pays."""
+    if not kernels or not (kernels["compiled"] or kernels["from_disk_cache"]):
+        return []
+    if kernels["from_disk_cache"] and kernels["compile_seconds"] < 1.0:
+        return [f"the panorama's {kernels['from_disk_cache']} Dr.Jit kernels came from the disk cache "
+                "(~/.drjit): each new world compiles its own, which this estimate leaves out "
+                "(tests/perf/perf_generate.py measures it)"]
+    return [f"includes {kernels['compile_seconds']:.1f} s of Dr.Jit kernel builds ({kernels['compiled']} kernels), "
+            "as each new world pays"]
 
 
 def _duration(seconds: float) -> str:

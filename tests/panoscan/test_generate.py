@@ -347,6 +347,31 @@ def test_dry_run_estimates_and_writes_nothing(tmp_path, capsys):
     assert numba.get_num_threads() == threads_before
 
 
+@pytest.mark.mitsuba
+def test_dry_run_says_what_the_world_paid_in_kernel_builds(tmp_path, capsys):
+    """A procedural world compiles Dr.Jit kernels; the dry run counts them and says whether it paid them."""
+    pytest.importorskip("mitsuba")
+    args = ["generate", "--out", str(tmp_path / "ds"), "--preset", "tiny", "--n", "3", "--dry-run", "--json",
+            "--source", "procedural", "--source-arg", "height=32", "--source-arg", "lighting_height=8",
+            "--source-arg", "spp=1", "--source-arg", "lighting_spp=2"]
+    assert main(args) == 0
+    kernels = json.loads(capsys.readouterr().out)["kernels"]
+    assert kernels["compiled"] + kernels["from_disk_cache"] > 0, kernels
+    assert main([a for a in args if a != "--json"] + ["--seed", "5"]) == 0  # a new world, as text
+    text = capsys.readouterr().out
+    assert "Dr.Jit kernel" in text and ("came from the disk cache" in text or "kernel builds" in text)
+
+
+def test_kernel_note_names_what_the_estimate_holds():
+    from panoscan.commands.generate import _kernel_note
+
+    assert _kernel_note({}) == [] and _kernel_note({"compiled": 0, "from_disk_cache": 0, "compile_seconds": 0.0}) == []
+    cached = _kernel_note({"compiled": 2, "from_disk_cache": 30, "compile_seconds": 0.01})
+    assert len(cached) == 1 and "leaves out" in cached[0]
+    built = _kernel_note({"compiled": 35, "from_disk_cache": 0, "compile_seconds": 5.25})
+    assert len(built) == 1 and "includes 5.2 s" in built[0] and "35 kernels" in built[0]
+
+
 def test_max_px_sets_the_frame_spacing(tmp_path, capsys):
     # the tiny sensor's pixels are ~1 deg: motions this small lift the render rate above tiny's 200 Hz floor
     # (which still holds while the sweep speeds up, so halving max_px more than doubles the frames)
