@@ -193,8 +193,9 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
         n_a = max(2, min(full, 240))
         n_b = max(1, n_a // 2)
         t0 = time.perf_counter()
-        with _kernel_builds() as kernels:
-            rec_b = make_scene(cfg, 0, tmp, max_frames=n_b)  # makes the panorama (kept for the second cut)
+        with _kernel_builds() as kernels:  # a warm-up cut: the panorama (kept for the cuts) and first calls
+            rec_w = make_scene(cfg, 0, tmp, max_frames=max(1, n_b // 4))
+        rec_b = make_scene(cfg, 0, tmp, max_frames=n_b)
         rec_a = make_scene(cfg, 0, tmp, max_frames=n_a)
         calib_s = time.perf_counter() - t0
     per_frame_keys = ("render", "simulate", "write")
@@ -204,9 +205,10 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
 
     df = max(rec_a["frames"] - rec_b["frames"], 1)
     s_frame = max((frame_cost(rec_a) - frame_cost(rec_b)) / df, frame_cost(rec_a) / rec_a["frames"] * 0.5)
-    # per-scene stages from the second cut, but the panorama's cost from the first (the second reuses it)
+    # per-scene stages from the last cut, but the panorama's cost from the warm-up (the cuts reuse it); the
+    # per-frame cost from the two timed cuts, both past the first calls (kernel loads, first-touch memory)
     fixed = {name: v for name, v in rec_a["timings"].items() if name not in per_frame_keys and name != "setup"}
-    fixed["source"] = max(rec_a["timings"].get("source", 0.0), rec_b["timings"].get("source", 0.0))
+    fixed["source"] = max(r["timings"].get("source", 0.0) for r in (rec_w, rec_b, rec_a))
     s_fixed = sum(fixed.values())
     b_frame = max((rec_a["bytes"] - rec_b["bytes"]) / df, 0.0)
     b_fixed = max(rec_a["bytes"] - b_frame * rec_a["frames"], 0.0)
@@ -221,7 +223,7 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
         "frames_per_scene_mean": mean_frames, "seconds_per_frame": s_frame, "fixed_seconds_per_scene": s_fixed,
         "seconds_per_scene": per_scene_s, "bytes_per_scene": per_scene_b,
         "estimated_seconds": total_s, "estimated_bytes": per_scene_b * cfg.n,
-        "calibration_stages": rec_a["timings"], "calibration_stages_first": rec_b["timings"],
+        "calibration_stages": rec_a["timings"], "calibration_stages_first": rec_w["timings"],
         "calibration_threads": threads or current_threads(),
         "source_seconds_per_scene": fixed["source"], "kernels": kernels or None,
     }
@@ -230,7 +232,8 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
              "calibrated with all of this machine's threads in one process" + (
                  "; parallel tasks share cores, so treat it as a lower bound" if k > 1 else ""))
     text = "\n".join([
-        f"calibrated on scene 0 ({rec_b['frames']} and {rec_a['frames']} of its {full} frames) in {calib_s:.1f} s",
+        f"calibrated on scene 0 ({rec_b['frames']} and {rec_a['frames']} of its {full} frames, after a "
+        f"{rec_w['frames']}-frame warm-up) in {calib_s:.1f} s",
         f"per scene: {mean_frames:.0f} frames x {s_frame * 1e3:.2f} ms + {s_fixed:.2f} s fixed (panorama "
         f"{fixed['source']:.2f} s) = {per_scene_s:.1f} s of one task, {_size(per_scene_b)}",
         f"estimate for {cfg.n} scenes on {k} parallel task(s): {_duration(total_s)}, "
