@@ -142,7 +142,7 @@ def preset_config(name: str, **overrides: Any) -> GenerateConfig:
 
 
 #: Bumped when scene content changes in a way that no configuration field shows (a new algorithm).
-#: 2: the remap renderer's angles in float32 (sample positions move by <= 1.4e-4 px), the simulator's
+#: 2: the remap renderer's angles in float32 (sample positions move by <= 2.5e-4 px), the simulator's
 #: passes in float64 like its walk (41 of 2.02 M events of a test clip moved).
 CONTENT_VERSION = 2
 

@@ -1111,36 +1111,36 @@ _QUIET8 = np.uint64(0x0101010101010101)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _walk_list(s_ok, s_ok8, s_idx, q0, q1, lo):
+def _gather(s_ok, s_idx, q0, q1, nw):
+    """Append the pixels of ``q0..q1 - 1`` with ``s_ok == 0`` to ``s_idx`` from ``nw`` (no branch a pixel)."""
+    for q in range(q0, q1):
+        s_idx[nw] = q
+        nw += 1 - s_ok[q]
+    return nw
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _walk_list(s_ok, s_idx, q0, q1, lo):
     """List the pixels of ``q0..q1 - 1`` with ``s_ok == 0`` in increasing order from ``s_idx[lo]``; return the end.
 
-    Gathered without a branch per pixel; aligned words of eight quiet pixels (``s_ok8``, the same bytes)
-    are skipped with one test (~94 % of the pixels of a paper frame are quiet: 0.36 -> 0.08-0.11 ms a frame).
+    ``s_ok`` is padded to whole 8-byte words: aligned words of eight quiet pixels are skipped with one test
+    (~94 % of the pixels of a paper frame are quiet: 0.36 -> 0.08-0.11 ms a frame).
     """
-    nw = lo
-    q = q0
-    while q < q1 and q % 8:
-        s_idx[nw] = q
-        nw += 1 - s_ok[q]
-        q += 1
-    while q + 8 <= q1:
-        if s_ok8[q >> 3] != _QUIET8:
-            for r in range(q, q + 8):
-                s_idx[nw] = r
-                nw += 1 - s_ok[r]
-        q += 8
-    while q < q1:
-        s_idx[nw] = q
-        nw += 1 - s_ok[q]
-        q += 1
-    return nw
+    words = s_ok.view(np.uint64)
+    head = min(q1, (q0 + 7) // 8 * 8)
+    tail = max(head, q1 // 8 * 8)
+    nw = _gather(s_ok, s_idx, q0, head, lo)
+    for w in range(head // 8, tail // 8):
+        if words[w] != _QUIET8:
+            nw = _gather(s_ok, s_idx, 8 * w, 8 * w + 8, nw)
+    return _gather(s_ok, s_idx, tail, q1, nw)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
                i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
                block_lo, block_hi, block_frame, block_start, phase, cap, buf_t, buf_pix, buf_p, block_n,
-               frame_end, s_x1, s_lb, s_ok, s_ok8, s_idx, s_dn, s_g, s_lw):
+               frame_end, s_x1, s_lb, s_ok, s_idx, s_dn, s_g, s_lw):
     """Advance the pixel blocks ``blocks`` through the frames of a chunk (``frames`` T x n_pixels).
 
     Frame ``k`` covers the interval ``(times[k], times[k + 1]]``. A block is a contiguous range of pixels
@@ -1177,7 +1177,7 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
                         s_lb[lo:hi], s_ok[lo:hi])
                 phase[b] = 1
                 block_start[b] = lo
-            nw = _walk_list(s_ok, s_ok8, s_idx, block_start[b], hi, lo)
+            nw = _walk_list(s_ok, s_idx, block_start[b], hi, lo)
             if prm[11] > 0.0:
                 _next_drifts(s_idx, lo, nw, key, leak_rate, cpos, ev_count, prm[9], s_dn, s_g)
             dt = (t1_us - t0_us) * 1e-6

@@ -82,9 +82,7 @@ class EventSimulator:
         self._phase = np.zeros(nb, np.uint8)
         self._s_x1 = np.empty(npix, np.float64)  # scratch of the vectorised passes
         self._s_lb = np.empty(npix, np.float64)
-        ok = np.ones(-(-npix // 8) * 8, np.uint8)  # padded to whole 8-byte words
-        self._s_ok = ok[:npix]
-        self._s_ok8 = ok.view(np.uint64)  # the same flags 8 at a time (the walk list skips quiet words)
+        self._s_ok = np.ones(-(-npix // 8) * 8, np.uint8)  # padded to whole words (the walk list skips quiet words)
         self._s_idx = np.empty(npix, np.int32)  # the pixels a block walks
         self._s_dn = np.zeros(npix, np.float64)  # their drift after their next event
         self._s_g = np.zeros((8, npix), np.float64)  # their inputs to it and to their filter
@@ -298,8 +296,7 @@ class EventSimulator:
                          s["t_ref"], s["drift"], s["refr_until"], s["noise_next"], s["noise_count"], s["ev_count"],
                          self._block_lo, self._block_hi, self._block_frame, self._block_start, self._phase,
                          self._cap, self._buf_t, self._buf_pix, self._buf_p, self._block_n, frame_end,
-                         self._s_x1, self._s_lb, self._s_ok, self._s_ok8, self._s_idx, self._s_dn, self._s_g,
-                         self._s_lw)
+                         self._s_x1, self._s_lb, self._s_ok, self._s_idx, self._s_dn, self._s_g, self._s_lw)
 
         todo = np.arange(nb, dtype=np.int64)
         while True:

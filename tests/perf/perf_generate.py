@@ -59,6 +59,12 @@ def run_one(source: str, source_config: dict, speed: float, max_px: float | None
         return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def projection(seconds: float) -> str:
+    """What ``seconds`` a scene come to for the paper's 4370 scenes."""
+    return (f"projected 4370 scenes: {4370 * seconds / 3600:.1f} h on 1 core, {4370 * seconds / 2 / 3600:.1f} h on "
+            f"this 2-core machine, {4370 * seconds / 100 / 3600:.2f} h per 100 cores")
+
+
 def main() -> None:
     """Measure and print."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -77,8 +83,8 @@ def main() -> None:
     for mp in a.max_px:
         for i in a.scenes:
             label = ("" if mp is None else f", max_px {mp:g}") + (f", scene {i}" if a.scenes != [0] else "")
-            runs[f"{a.source} (paper{label})"] = run_one(a.source, {}, a.speed, mp, i, a.warm_kernels)
-            groups.setdefault(mp, []).append(runs[f"{a.source} (paper{label})"])
+            rec = runs[f"{a.source} (paper{label})"] = run_one(a.source, {}, a.speed, mp, i, a.warm_kernels)
+            groups.setdefault(mp, []).append(rec)
     for name, r in runs.items():
         print(f"== {name}")
         print(f"  frames {r['frames']}, events {r['events'] / 1e6:.2f} M, file {r['bytes'] / 1e6:.1f} MB "
@@ -87,9 +93,7 @@ def main() -> None:
         for k, v in sorted(r["timings"].items(), key=lambda kv: -kv[1]):
             print(f"  {k:10s} {v:8.2f} s  {100 * v / total:5.1f} %")
         print(f"  wall {r['wall_s']:.1f} s, cpu {r['cpu_s']:.1f} s (one thread), peak RSS {r['peak_rss_mib']:.0f} MiB")
-        per = r["wall_s"]
-        print(f"  projected 4370 scenes: {4370 * per / 3600:.1f} h on 1 core, {4370 * per / 2 / 3600:.1f} h on this "
-              f"2-core machine, {4370 * per / 100 / 3600:.2f} h per 100 cores")
+        print(f"  {projection(r['wall_s'])}")
     if len(a.scenes) > 1:
         for mp, group in groups.items():
             keys = sorted({k for r in group for k in r["timings"]})
@@ -98,9 +102,7 @@ def main() -> None:
             label = "" if mp is None else f" at max_px {mp:g}"
             print(f"== mean of scenes {a.scenes}{label}: " + ", ".join(f"{k} {v:.1f} s" for k, v in
                                                                      sorted(mean.items(), key=lambda kv: -kv[1])))
-            print(f"  cpu {cpu:.1f} s, peak RSS max {max(r['peak_rss_mib'] for r in group):.0f} MiB; projected 4370 "
-                  f"scenes: {4370 * cpu / 3600:.1f} h on 1 core, {4370 * cpu / 2 / 3600:.1f} h on this 2-core "
-                  f"machine, {4370 * cpu / 100 / 3600:.2f} h per 100 cores")
+            print(f"  cpu {cpu:.1f} s, peak RSS max {max(r['peak_rss_mib'] for r in group):.0f} MiB; {projection(cpu)}")
     print(json.dumps({k: {kk: v[kk] for kk in ("frames", "events", "bytes", "timings", "wall_s", "cpu_s",
                                                 "peak_rss_mib")} for k, v in runs.items()}))
 

@@ -143,14 +143,14 @@ def test_walk_list_skips_quiet_words_and_lists_every_other_pixel():
     """``_walk_list`` (eight flags a word) equals the plain per-pixel gathering, for any range and density."""
     rng = np.random.default_rng(5)
     n = 8 * 50 + 3  # a tail that is not a whole word
-    buf = np.ones(-(-n // 8) * 8, np.uint8)
-    s_ok, s_ok8 = buf[:n], buf.view(np.uint64)
+    buf = np.ones(-(-n // 8) * 8, np.uint8)  # padded to whole words, as the engine allocates it
+    s_ok = buf[:n]
     for density in (0.0, 0.01, 0.06, 0.5, 1.0):
         s_ok[:] = rng.random(n) >= density
         s_ok[40:56] = 1  # two whole quiet words
         for q0, q1, lo in ((0, n, 0), (3, n, 0), (13, 200, 5), (16, 24, 16), (17, 22, 0), (n, n, 0)):
             s_idx = np.full(n + 8, -1, np.int32)
-            end = K._walk_list(s_ok, s_ok8, s_idx, q0, q1, lo)
+            end = K._walk_list(buf, s_idx, q0, q1, lo)
             want = np.flatnonzero(s_ok[q0:q1] == 0) + q0
             assert end == lo + len(want)
             np.testing.assert_array_equal(s_idx[lo:end], want)
