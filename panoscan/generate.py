@@ -143,8 +143,10 @@ def preset_config(name: str, **overrides: Any) -> GenerateConfig:
 
 #: Bumped when scene content changes in a way that no configuration field shows (a new algorithm).
 #: 2: the remap renderer's angles in float32 (sample positions move by <= 2.5e-4 px), the simulator's
-#: passes in float64 like its walk (41 of 2.02 M events of a test clip moved).
-CONTENT_VERSION = 2
+#: passes in float64 like its walk (41 of 2.02 M events of a test clip moved). 3: the simulator's quiet
+#: pixels advance their filter in one step within ``filter_quiet_tolerance`` (a new field, so the hash moves
+#: anyway; the version says the algorithm changed with it).
+CONTENT_VERSION = 3
 
 
 def effective_defaults(cfg: GenerateConfig) -> dict[str, Any]:

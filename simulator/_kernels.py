@@ -20,10 +20,12 @@ Shot noise is drawn by thinning: candidates form a Poisson process at the pixel'
 interpolated linearly between the frames: an exact Poisson process with the intensity-dependent rate.
 
 The state is written back only where it changed: a pixel without events only stores its new signal, so
-the common case costs a few loads, one log and three stores. Vectorised passes over a block decide which
-pixels have no event in the interval (their signal stays inside the threshold band at every sub-step end)
-and commit those; only the others are walked. In frames that need sub-steps, the sub-step pass works in
-tiles of ``_TILE`` pixels, each evaluating as many sub-steps as its brightest pixel needs.
+the common case costs a few loads, one log and three stores. A vectorised pass over a block takes one
+filter step for every pixel and decides which pixels cannot have an event in the interval (:func:`_pass_one`:
+the signal at t1, or for a pixel with sub-steps the range its sub-steps cannot leave, inside the threshold
+band) and commits those; only the others are walked. A quiet pixel with sub-steps needs only its signal at
+t1, which the one step gives within ``filter_quiet_tolerance`` where its error bound allows (else it is
+walked with its sub-steps): that spares the vectorised sub-steps of the ~95 % of pixels that are quiet.
 
 Layout (:func:`run_blocks`): the pixels are split into blocks (contiguous ranges); a block goes through all
 the frames of a chunk before the next block starts, so its state stays in the cache, and blocks are
@@ -35,8 +37,9 @@ microsecond and clamped into (t0, t1], so the events of one interval all come be
 
 Sub-step arithmetic (frames with ``dt * omega0 > filter_substep_fraction``): the sub-step count, its
 reciprocal, the bandwidth at each sub-step's middle and the sub-step length are computed the same way in
-the vectorised pass and in the walk; the filter coefficient ``e^-a`` above the series' range (a >= 0.5)
-is :func:`_exp_neg` (within 1.5 ulp of ``math.exp``, vectorisable).
+the walk and its vectorised preparation (:func:`_walk_chains`), and the one step the same way in the pass
+and the walk; the filter coefficient ``e^-a`` above the series' range (a >= 0.5) is :func:`_exp_neg`
+(within 1.5 ulp of ``math.exp``, vectorisable).
 """
 
 from __future__ import annotations
@@ -52,8 +55,10 @@ __all__ = ["PRM", "FLAG_DEAD", "FLAG_HOT", "run_blocks", "init_pixels", "gather_
            "uniform01"]
 
 #: Indices into the float64 parameter vector handed to the kernels.
+#: ``walk_all`` (verification only) walks every pixel, which the vectorised passes must only speed up.
 PRM = dict(scale=0, knee=1, log_knee=2, omega0=3, substep_frac=4, max_substeps=5, shot_k=6, shot_smax=7,
-           refractory_s=8, leak_jitter=9, log_floor=10, leak_on=11, noise_on=12, inv_knee=13)
+           refractory_s=8, leak_jitter=9, log_floor=10, leak_on=11, noise_on=12, inv_knee=13, walk_all=14,
+           quiet_tol=15)
 
 FLAG_DEAD = np.uint8(1)
 FLAG_HOT = np.uint8(2)
@@ -373,28 +378,6 @@ def _pass_linlog(frame, scale, knee, log_knee, inv_knee, log_floor, s_x1):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
-def _pass_filter(frame, scale, knee, a_max, frac, i_prev, x_prev, lpf, s_x1, s_lb):
-    """One exact filter step to t1 into ``s_lb``; NaN where the pixel needs sub-steps (or a >= 0.5)."""
-    inv = 1.0 / (1.0 + knee)
-    for q in range(frame.shape[0]):
-        i1 = frame[q] * scale
-        i1 = i1 if i1 > 0.0 else 0.0
-        i0 = float(i_prev[q])
-        x0 = np.float64(x_prev[q])
-        x1 = s_x1[q]
-        bw = (0.5 * (i0 + i1) + knee) * inv
-        bw = bw if bw < 1.0 else 1.0
-        ih = i0 if i0 > i1 else i1
-        bwh = (ih + knee) * inv
-        bwh = bwh if bwh < 1.0 else 1.0
-        a = a_max * bw
-        phi = _phi_series(a)
-        e = 1.0 - a * phi
-        lb = x1 - (x1 - x0) * phi + (np.float64(lpf[q]) - x0) * e
-        s_lb[q] = lb if (a_max * bwh <= frac and a < 0.5) else np.nan
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
 def _pass_band(t1f, s_lb, ref, cpos, cneg, t_ref, drift, noise_next, s_ok, dyn):
     """``s_ok = 1`` where the pixel has no event in the interval.
 
@@ -439,7 +422,7 @@ def _n_substeps(amax, inv_frac, max_sub):
 def _substeps(i0, i1, knee, inv1k, a_max, dt, omega0, inv_frac, max_sub):
     """(count, its reciprocal, length, exponent at full bandwidth) of a pixel's sub-steps over (I0, I1).
 
-    One place for the sub-step pass and the walk's preparation, which must agree bit for bit.
+    One place for the pass's count test, the walk and its preparation, which must agree bit for bit.
     """
     ih = i0 if i0 > i1 else i1
     bwh = (ih + knee) * inv1k
@@ -450,273 +433,126 @@ def _substeps(i0, i1, knee, inv1k, a_max, dt, omega0, inv_frac, max_sub):
     return nsegf, inv_n, h, h * omega0
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _seg(j, use_exp, nsegf, a1, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp, cn, ok):
-    """Sub-step ``j`` (a constant) of one pixel's filter (a no-op when ``j >= nsegf``); see :func:`_multi_tile`.
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _one_step(use_exp, i0, i1, x0, x1, la, knee, inv1k, a_max):
+    """(filtered signal at t1 after one exact step at the middle bandwidth, that step's exponent).
 
-    Returns the filtered signal and the input at the sub-step's end and the updated "no event" flag.
-    The coefficients are :func:`_filter_coeffs`' (the exponential evaluated only when ``use_exp``; without
-    it a sub-step with a >= 0.5 clears the flag, leaving the pixel to the walk). The same arithmetic as the
-    walk's sub-steps (``_walk_pixels``), operation for operation.
+    The coefficients are :func:`_filter_coeffs`' (both branches evaluated, one selected: the walk's values);
+    without ``use_exp`` (frames with ``a_max < 0.5``) only the series is evaluated.
     """
-    act = j < nsegf
-    last = j + 1 == nsegf
-    xb = x1 if last else x0 + dxn * (j + 1)
-    if j == 0:
-        one = nsegf == 1.0
-        bw = bw1 if one else bw0 + bws * 0.5
-        bw = bw if bw < 1.0 else 1.0
-        a = a1 * bw if one else hw * bw
-    else:
-        bw = bw0 + bws * (j + 0.5)
-        bw = bw if bw < 1.0 else 1.0
-        a = hw * bw
+    bw = (0.5 * (i0 + i1) + knee) * inv1k
+    a = a_max * (bw if bw < 1.0 else 1.0)
     phi = _phi_series(a)
     e = 1.0 - a * phi
-    small = a < 0.5
     if use_exp:
+        small = a < 0.5
         ex = _exp_neg(a)
-        phx = (1.0 - ex) / a
         e = e if small else ex
-        phi = phi if small else phx
-        small = True
-    lb = xb - (xb - xa) * phi + (la - xa) * e
-    diff = lb - rf0 + dh * (j + 1)
-    ok_j = small and diff < cp and diff > -cn
-    return (lb if act else la), (xb if act else xa), (ok and ok_j) if act else ok
+        phi = phi if small else (1.0 - ex) / a
+    return x1 - (x1 - x0) * phi + (la - x0) * e, a
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
-def _multi_tile(j0, slots, final, use_exp, frame, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, i_prev, x_prev,
-                lpf, s_x1, ref, cpos, cneg, t_ref, drift, noise_next, s_lb):
-    """Sub-steps ``j0`` to ``j0 + slots - 1`` (constants) of the filter and the band test at their ends.
+def _one_step_suffices(i0, i1, x0, x1, knee, inv1k, a_max, a, quiet_tol):
+    """Whether one filter step (exponent ``a`` at the middle bandwidth) is within ``quiet_tol`` of the filter.
 
-    For every pixel of a tile (vectorised). A pixel takes ``n = min(max_sub, ceil(a_max bw(max(I0, I1)) /
-    frac))`` sub-steps; its filtered signal is linear inside a sub-step and so is the reference, so the band
-    holds all along when it holds at every sub-step end. Reads the signal at the start of sub-step ``j0``
-    from ``s_lb`` when ``j0 > 0`` (``lpf`` otherwise) and writes it at the end of the last one there: the
-    signal at t1 where the pixel has no event in the interval, NaN where it may have one (then the walk
-    decides). In the ``final`` pass, pixels that need more than ``j0 + slots`` sub-steps are left to the walk.
+    One step at the middle bandwidth is exact while the bandwidth is constant; to first order in the change
+    ``da`` of the exponent over the interval its error is ``da dx F(a) / a`` (``dx`` the input's change,
+    ``F(a) = (1 - e^-a) / (2a) - (1 - e^-a (1 + a)) / a^2``: ``da dx / 12`` for small ``a``,
+    ``da dx / (2 a^2)`` for large), below ``da dx / (12 + 2 a^2)``. A tolerance of 0 never allows it.
+    """
+    b0 = (i0 + knee) * inv1k
+    b0 = b0 if b0 < 1.0 else 1.0
+    b1 = (i1 + knee) * inv1k
+    b1 = b1 if b1 < 1.0 else 1.0
+    return quiet_tol > 0.0 and (a_max * abs(b1 - b0)) * abs(x1 - x0) <= quiet_tol * (12.0 + 2.0 * a * a)
+
+
+#: Margin (log units) of the quiet test of pixels with sub-steps: far above the rounding of their nodes
+#: (their coefficients' errors, ~3e-11, times differences the band keeps below ~1).
+_HULL_MARGIN = 1e-9
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
+def _pass_one(use_exp, multi, frame, scale, knee, a_max, inv_frac, max_sub, quiet_tol, t0f, t1f, i_prev, x_prev, lpf,
+              s_x1, ref, cpos, cneg, t_ref, drift, noise_next, s_lb):
+    """One filter step to t1 and the quiet test of every pixel: ``s_lb`` = the new signal of a quiet pixel.
+
+    NaN where the pixel may have an event in the interval (the walk decides): a noise candidate before t1,
+    refractory (NaN ``ref``), or its signal may leave the threshold band. A pixel of one step
+    (:func:`_n_substeps`) has a signal linear in t, so the band test at t1 decides. A pixel with sub-steps
+    (only in ``multi`` frames) is quiet when the range its signal cannot leave is inside the band at t0 and
+    t1 (the reference is linear): each sub-step's end is a convex combination of its start and the input's
+    two ends (weights ``e^-a``, ``phi - e^-a``, ``1 - phi``), so every node stays between L0, X0 and X1 and
+    none can fire. It then advances in one step where that step's error is within ``quiet_tol``
+    (:func:`_one_step_suffices`); otherwise it is walked with its sub-steps.
     """
     inv1k = 1.0 / (1.0 + knee)
-    a_max = dt * omega0
     for q in range(frame.shape[0]):
         i1 = frame[q] * scale
         i1 = i1 if i1 > 0.0 else 0.0
         i0 = float(i_prev[q])
         x0 = np.float64(x_prev[q])
         x1 = s_x1[q]
-        la = s_lb[q] if j0 > 0 else np.float64(lpf[q])
-        nsegf, inv_n, h, hw = _substeps(i0, i1, knee, inv1k, a_max, dt, omega0, inv_frac, max_sub)
+        la = np.float64(lpf[q])
+        lb, a = _one_step(use_exp, i0, i1, x0, x1, la, knee, inv1k, a_max)
         d = float(drift[q])
-        rf0 = float(ref[q]) - d * ((t0f - t_ref[q]) * 1e-6)
-        dh = d * h
-        ok = noise_next[q] > t1f
-        if final:
-            ok = ok and nsegf <= j0 + slots
+        rf = float(ref[q])
+        rf1 = rf - d * ((t1f - t_ref[q]) * 1e-6)
         cp = float(cpos[q])
         cn = float(cneg[q])
-        dxn = (x1 - x0) * inv_n
-        bw0 = (i0 + knee) * inv1k
-        bws = ((i1 - i0) * inv_n) * inv1k
-        bw1 = (0.5 * (i0 + i1) + knee) * inv1k
-        xa = x0 + dxn * j0 if j0 > 0 else x0
-        la, xa, ok = _seg(j0, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp, cn, ok)
-        if slots > 1:
-            la, xa, ok = _seg(j0 + 1, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
-                              cn, ok)
-        if slots > 2:
-            la, xa, ok = _seg(j0 + 2, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
-                              cn, ok)
-        if slots > 3:
-            la, xa, ok = _seg(j0 + 3, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
-                              cn, ok)
-        if slots > 4:
-            la, xa, ok = _seg(j0 + 4, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
-                              cn, ok)
-        if slots > 5:
-            la, xa, ok = _seg(j0 + 5, use_exp, nsegf, a_max, hw, x0, dxn, x1, bw0, bws, bw1, la, xa, rf0, dh, cp,
-                              cn, ok)
-        s_lb[q] = la if ok else np.nan
-
-
-#: Pixels per tile of the sub-step pass (each tile evaluates as many sub-steps as its brightest pixel needs).
-_TILE = 128
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _single_tile(frame, scale, knee, a_max, frac, t1f, i_prev, x_prev, lpf, s_x1, ref, cpos, cneg, t_ref, drift,
-                 noise_next, s_lb):
-    """:func:`_pass_filter` and :func:`_pass_band` fused, for a tile whose pixels all take one step.
-
-    Writes the filtered signal at t1 where the pixel has no event, NaN where it may have one.
-    """
-    inv = 1.0 / (1.0 + knee)
-    for q in range(frame.shape[0]):
-        i1 = frame[q] * scale
-        i1 = i1 if i1 > 0.0 else 0.0
-        i0 = float(i_prev[q])
-        x0 = np.float64(x_prev[q])
-        x1 = s_x1[q]
-        bw = (0.5 * (i0 + i1) + knee) * inv
-        bw = bw if bw < 1.0 else 1.0
-        ih = i0 if i0 > i1 else i1
-        bwh = (ih + knee) * inv
-        bwh = bwh if bwh < 1.0 else 1.0
-        a = a_max * bw
-        phi = _phi_series(a)
-        e = 1.0 - a * phi
-        lb = x1 - (x1 - x0) * phi + (np.float64(lpf[q]) - x0) * e
-        rf = float(ref[q]) - drift[q] * ((t1f - t_ref[q]) * 1e-6)
-        diff = lb - rf
-        ok = a_max * bwh <= frac and a < 0.5 and noise_next[q] > t1f and diff < cpos[q] and diff > -cneg[q]
+        diff = lb - rf1
+        ok = diff < cp and diff > -cn
+        if multi:
+            ih = i0 if i0 > i1 else i1
+            bwh = (ih + knee) * inv1k
+            one = _n_substeps(a_max * (bwh if bwh < 1.0 else 1.0), inv_frac, max_sub) <= 1.0  # the walk's count
+            rf0 = rf - d * ((t0f - t_ref[q]) * 1e-6)
+            lo = x0 if x0 < x1 else x1
+            lo = la if la < lo else lo
+            hi = x0 if x0 > x1 else x1
+            hi = la if la > hi else hi
+            cpm = cp - _HULL_MARGIN
+            cnm = _HULL_MARGIN - cn
+            hull = hi - rf0 < cpm and hi - rf1 < cpm and lo - rf0 > cnm and lo - rf1 > cnm
+            ok = ok if one else hull and _one_step_suffices(i0, i1, x0, x1, knee, inv1k, a_max, a, quiet_tol)
+        ok = ok and noise_next[q] > t1f
         s_lb[q] = lb if ok else np.nan
 
 
-# The variants of _multi_tile, each its own compilation unit (one huge function would take LLVM minutes).
+# The variants of _pass_one, each its own compilation unit: s / e = series only (a_max < 0.5) / with the
+# exponential; m = a frame with sub-steps.
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_0_2_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=0, slots=2, final=True, use_exp=False."""
-    _multi_tile(0, 2, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_0_3_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=0, slots=3, final=True, use_exp=False."""
-    _multi_tile(0, 3, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
+def _pass_one_s(fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_pass_one` with use_exp=False, multi=False."""
+    _pass_one(False, False, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr,
+              nn, lb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_0_4_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=0, slots=4, final=True, use_exp=False."""
-    _multi_tile(0, 4, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
+def _pass_one_sm(fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_pass_one` with use_exp=False, multi=True."""
+    _pass_one(False, True, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr,
+              nn, lb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_0_6_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=0, slots=6, final=True, use_exp=False."""
-    _multi_tile(0, 6, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
+def _pass_one_e(fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_pass_one` with use_exp=True, multi=False."""
+    _pass_one(True, False, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr,
+              nn, lb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_0_4(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=0, slots=4, final=False, use_exp=False."""
-    _multi_tile(0, 4, False, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_4_4_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=4, slots=4, final=True, use_exp=False."""
-    _multi_tile(4, 4, True, False, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_0_2_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=0, slots=2, final=True, use_exp=True."""
-    _multi_tile(0, 2, True, True, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_0_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=0, slots=4, final=True, use_exp=True."""
-    _multi_tile(0, 4, True, True, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_0_4_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=0, slots=4, final=False, use_exp=True."""
-    _multi_tile(0, 4, False, True, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
-def _mt_4_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
-    """:func:`_multi_tile` with j0=4, slots=4, final=True, use_exp=True."""
-    _multi_tile(4, 4, True, True, fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                cp, cn, tr, dr, nn, lb)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
-def _pass_multi(frame, scale, knee, dt, omega0, frac, max_sub, t0f, t1f, i_prev, x_prev, lpf, s_x1, ref, cpos,
-                cneg, t_ref, drift, noise_next, s_lb):
-    """:func:`_multi_tile` over the tiles of a block, each with the sub-step count its brightest pixel needs.
-
-    The exponential is evaluated only in tiles where a sub-step may reach a >= 0.5 (a pixel at the
-    sub-step cap, or ``frac >= 0.5``); elsewhere the series is exact to 3e-11 and is what the walk uses.
-    More than 6 sub-steps take two passes (LLVM does not vectorise a loop body that large).
-    """
-    a_max = dt * omega0
-    inv_frac = 1.0 / frac
-    inv1k = 1.0 / (1.0 + knee)
-    npx = frame.shape[0]
-    for t in range(0, npx, _TILE):
-        e_ = min(t + _TILE, npx)
-        ih = 0.0
-        for q in range(t, e_):
-            v = frame[q] * scale
-            ih = v if v > ih else ih
-            v = float(i_prev[q])
-            ih = v if v > ih else ih
-        bwh = (ih + knee) * inv1k
-        bwh = bwh if bwh < 1.0 else 1.0
-        amax = a_max * bwh
-        ns = _n_substeps(amax, inv_frac, max_sub)  # the tile's largest count (the count grows with I)
-        use_exp = frac >= 0.5 or (ns >= max_sub and amax >= 0.5 * max_sub * (1.0 - 1e-9))
-        fr = frame[t:e_]
-        ip = i_prev[t:e_]
-        xp = x_prev[t:e_]
-        lp = lpf[t:e_]
-        sx = s_x1[t:e_]
-        rf = ref[t:e_]
-        cp = cpos[t:e_]
-        cn = cneg[t:e_]
-        tr = t_ref[t:e_]
-        dr = drift[t:e_]
-        nn = noise_next[t:e_]
-        lb = s_lb[t:e_]
-        if use_exp and ns <= 2.0:
-            _mt_0_2_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx,
-                        rf, cp, cn, tr, dr, nn, lb)
-        elif use_exp and ns <= 4.0:
-            _mt_0_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx,
-                        rf, cp, cn, tr, dr, nn, lb)
-        elif use_exp:
-            _mt_0_4_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx,
-                        rf, cp, cn, tr, dr, nn, lb)
-            _mt_4_4_f_e(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx,
-                        rf, cp, cn, tr, dr, nn, lb)
-        elif ns <= 1.0:  # the single-step arithmetic of frames without sub-steps
-            _single_tile(fr, scale, knee, a_max, frac, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb)
-        elif ns <= 2.0:
-            _mt_0_2_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                        cp, cn, tr, dr, nn, lb)
-        elif ns <= 3.0:
-            _mt_0_3_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                        cp, cn, tr, dr, nn, lb)
-        elif ns <= 4.0:
-            _mt_0_4_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                        cp, cn, tr, dr, nn, lb)
-        elif ns <= 6.0:
-            _mt_0_6_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                        cp, cn, tr, dr, nn, lb)
-        else:
-            _mt_0_4(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                        cp, cn, tr, dr, nn, lb)
-            _mt_4_4_f(fr, scale, knee, dt, omega0, inv_frac, max_sub, t0f, t1f, ip, xp, lp, sx, rf,
-                        cp, cn, tr, dr, nn, lb)
+def _pass_one_em(fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
+    """:func:`_pass_one` with use_exp=True, multi=True."""
+    _pass_one(True, True, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr,
+              nn, lb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
 def _pass_ok(s_lb, s_ok):
-    """``s_ok = 1`` where :func:`_pass_multi` found no event (a number, not NaN)."""
+    """``s_ok = 1`` where :func:`_pass_one` found no event (a number, not NaN)."""
     for q in range(s_lb.shape[0]):
         v = s_lb[q]
         s_ok[q] = 1 if v == v else 0
@@ -771,21 +607,18 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
         nseg = 1
         inv_n = 1.0
         av = False
-        if filt and a_max > frac:  # a frame with sub-steps: _multi_tile's arithmetic
+        if filt and a_max > frac:  # a frame with sub-steps
             bwh = (max(i0, i1) + knee) * inv1k
             nsegf = _n_substeps(a_max * (bwh if bwh < 1.0 else 1.0), inv_frac, max_sub)
             nseg = int(nsegf)
             inv_n = 1.0 / nsegf
-            if nseg == 1:
-                bw = (0.5 * (i0 + i1) + knee) * inv1k
-                e, phi = _filter_coeffs(a_max * (bw if bw < 1.0 else 1.0))
-                lb = x1 - (x1 - x0) * phi + (la - x0) * e
+            if nseg == 1:  # the pass's step
+                lb, _ = _one_step(a_max >= 0.5, i0, i1, x0, x1, la, knee, inv1k, a_max)
             else:
                 lb = la  # per segment below (from _walk_chains)
                 av = s_lw[8, jj] > 0.0
         elif filt:
-            e, phi = _filter_coeffs(a_max * _bandwidth(0.5 * (i0 + i1), knee))
-            lb = x1 - (x1 - x0) * phi + (la - x0) * e
+            lb, _ = _one_step(a_max >= 0.5, i0, i1, x0, x1, la, knee, inv1k, a_max)
         else:
             lb = x1
         h = dt * inv_n
@@ -820,7 +653,7 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
                 tb = dt
                 xb = x1
                 lb = lb1
-            else:  # the same arithmetic as _seg
+            else:  # the same arithmetic as _chain_step
                 last = j == nseg - 1
                 ta = j * h
                 tb = dt if last else (j + 1) * h
@@ -1069,7 +902,9 @@ def _passes(fr, t0_us, t1_us, prm, cpos, cneg, i_prev, x_prev, lpf, ref, t_ref, 
     log_knee = prm[2]
     omega0 = prm[3]
     frac = prm[4]
-    max_sub = int(prm[5])
+    inv_frac = 1.0 / frac
+    max_sub = prm[5]
+    quiet_tol = prm[15]
     log_floor = prm[10]
     leak_on = prm[11] > 0.0
     noise_on = prm[12] > 0.0
@@ -1082,19 +917,26 @@ def _passes(fr, t0_us, t1_us, prm, cpos, cneg, i_prev, x_prev, lpf, ref, t_ref, 
     t0f = float(t0_us)
     t1f = float(t1_us)
     _pass_linlog(fr, scale, knee, log_knee, inv_knee, log_floor, s_x1)
-    s_sig = s_x1
-    if filt and a_max > frac:  # some pixels may need sub-steps
-        _pass_multi(fr, scale, knee, dt, omega0, frac, max_sub, t0f, t1f, i_prev, x_prev, lpf, s_x1, ref, cpos,
-                    cneg, t_ref, drift, noise_next, s_lb)
-        _pass_ok(s_lb, s_ok)
-    else:
-        if filt:
-            _pass_filter(fr, scale, knee, a_max, frac, i_prev, x_prev, lpf, s_x1, s_lb)
-            s_sig = s_lb
-        if dyn:
-            _pass_band(t1f, s_sig, ref, cpos, cneg, t_ref, drift, noise_next, s_ok, True)
+    if filt:
+        if a_max >= 0.5 and a_max > frac:
+            _pass_one_em(fr, scale, knee, a_max, inv_frac, max_sub, quiet_tol, t0f, t1f, i_prev, x_prev, lpf,
+                         s_x1, ref, cpos, cneg, t_ref, drift, noise_next, s_lb)
+        elif a_max > frac:
+            _pass_one_sm(fr, scale, knee, a_max, inv_frac, max_sub, quiet_tol, t0f, t1f, i_prev, x_prev, lpf,
+                         s_x1, ref, cpos, cneg, t_ref, drift, noise_next, s_lb)
+        elif a_max >= 0.5:
+            _pass_one_e(fr, scale, knee, a_max, inv_frac, max_sub, quiet_tol, t0f, t1f, i_prev, x_prev, lpf,
+                        s_x1, ref, cpos, cneg, t_ref, drift, noise_next, s_lb)
         else:
-            _pass_band(t1f, s_sig, ref, cpos, cneg, t_ref, drift, noise_next, s_ok, False)
+            _pass_one_s(fr, scale, knee, a_max, inv_frac, max_sub, quiet_tol, t0f, t1f, i_prev, x_prev, lpf,
+                        s_x1, ref, cpos, cneg, t_ref, drift, noise_next, s_lb)
+        _pass_ok(s_lb, s_ok)
+    elif dyn:
+        _pass_band(t1f, s_x1, ref, cpos, cneg, t_ref, drift, noise_next, s_ok, True)
+    else:
+        _pass_band(t1f, s_x1, ref, cpos, cneg, t_ref, drift, noise_next, s_ok, False)
+    if prm[14] > 0.0:  # verification: every pixel walked (what the passes must reproduce)
+        s_ok[:] = 0
     if filt:
         if keep_i:
             _pass_store(fr, scale, s_ok, s_x1, s_lb, i_prev, x_prev, lpf, True, True)

@@ -42,6 +42,7 @@ _RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "threshold_min": (0.0, math.inf, False, False),
     "cutoff_hz": (0.0, math.inf, True, False),
     "filter_substep_fraction": (0.0, math.inf, False, False),
+    "filter_quiet_tolerance": (0.0, math.inf, True, False),
     "max_filter_substeps": (1, 1 << 16, True, True),
     "leak_rate_hz": (0.0, math.inf, True, False),
     "leak_jitter": (0.0, math.inf, True, False),
@@ -95,10 +96,16 @@ class SimulatorConfig:
             in proportion to ``(I + k) / (1 + k)`` with k = ``lin_log_threshold`` (v2e's intensity-dependent
             bandwidth). 0 disables the low-pass filter.
         filter_substep_fraction: a frame interval longer than this fraction of the pixel's time constant is
-            split into equal sub-steps (v2e keeps steps below tau/3), so tau follows the intensity inside it.
+            split into equal sub-steps (v2e keeps steps below tau/3), so tau follows the intensity inside it
+            and the signal's course through the interval, which times the events, is resolved.
         max_filter_substeps: cap on those sub-steps (the exponential update is exact for a constant tau,
             so beyond a few sub-steps the remaining error is negligible and only costs time: against 64
             sub-steps, 4 and 8 both change 0.05-0.08 % of the per-pixel event counts; tests/perf/perf_substeps.py).
+        filter_quiet_tolerance: a pixel that cannot fire in an interval (the range its signal cannot leave
+            is inside its threshold band) needs only its signal at the interval's end: it advances in one
+            step where that step's first-order error bound (change of the exponent x change of the input /
+            (12 + 2 a^2), log units) is within this tolerance, instead of its sub-steps. 0: never (every
+            pixel takes its sub-steps).
         leak_rate_hz: mean rate of leak ON events: the reference drifts down by C+ every 1/rate seconds.
         leak_jitter: spread of each leak interval: at every event of a pixel its drift speed is redrawn as
             ``rate * C+ / m`` with m log-normal of mean 1 and this log standard deviation.
@@ -130,6 +137,7 @@ class SimulatorConfig:
     threshold_min: float = 0.01
     cutoff_hz: float = 300.0
     filter_substep_fraction: float = 1.0 / 3.0
+    filter_quiet_tolerance: float = 1e-3
     max_filter_substeps: int = 4
     leak_rate_hz: float = 0.01
     leak_jitter: float = 0.1

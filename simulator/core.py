@@ -149,6 +149,7 @@ def param_vector(config: SimulatorConfig) -> np.ndarray:
     v[K.PRM["inv_knee"]] = 1.0 / k if k > 0 else 0.0
     v[K.PRM["omega0"]] = 2.0 * math.pi * c.cutoff_hz
     v[K.PRM["substep_frac"]] = c.filter_substep_fraction
+    v[K.PRM["quiet_tol"]] = c.filter_quiet_tolerance
     v[K.PRM["max_substeps"]] = c.max_filter_substeps
     v[K.PRM["shot_k"]] = c.shot_noise_intensity_factor
     v[K.PRM["shot_smax"]] = max(_shot_s0(c), c.shot_noise_intensity_factor)

@@ -4,12 +4,13 @@ Between two frames the photoreceptor filter follows ``tau(I)``, which changes wi
 the interval; the simulator splits a long interval into sub-steps (``filter_substep_fraction``), up to
 ``max_filter_substeps``. This script renders one short scan of one panorama once (dvxplorer, frames at the
 generator's ``max_px``), simulates it with a generator draw at several photoreceptor cutoffs and sub-step
-caps, and compares each event stream with a fine reference (64 sub-steps, steps below tau / 12), with the
+caps and quiet-pixel tolerances (``filter_quiet_tolerance``), and compares each event stream with a fine
+reference (64 sub-steps, steps below tau / 12, no one-step pixels), with the
 statistics of ``perf_sampling.py`` (count error, event-time error over pixels with the reference's count).
 The simulator runs on one thread; its seconds are the cost.
 
     .venv/bin/python tests/perf/perf_substeps.py [--yaw 15] [--cutoffs 900 465 100] [--caps 8 4 2]
-        [--json out.json]
+        [--quiet-tols 0 1e-3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=20.0, help="deg/s")
     ap.add_argument("--cutoffs", type=float, nargs="+", default=[900.0, 465.0, 100.0], help="Hz")
     ap.add_argument("--caps", type=int, nargs="+", default=[8, 4, 2], help="max_filter_substeps to compare")
+    ap.add_argument("--quiet-tols", type=float, nargs="+", default=[0.0, 1e-3],
+                    help="filter_quiet_tolerance values to compare (log units; 0: every pixel takes its sub-steps)")
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args()
 
@@ -73,19 +76,22 @@ def main() -> None:
         return concat_events(out), time.perf_counter() - t0
 
     rows = []
-    variants = [(64, 1.0 / 12.0)] + [(c, 1.0 / 3.0) for c in args.caps]
+    variants = [(64, 1.0 / 12.0, 0.0)] + [(c, 1.0 / 3.0, q) for c in args.caps for q in args.quiet_tols]
     for cutoff in args.cutoffs:
         ref = None
-        for cap, frac in variants:
-            cfg = dataclasses.replace(base, cutoff_hz=cutoff, max_filter_substeps=cap, filter_substep_fraction=frac)
+        for cap, frac, quiet in variants:
+            cfg = dataclasses.replace(base, cutoff_hz=cutoff, max_filter_substeps=cap, filter_substep_fraction=frac,
+                                      filter_quiet_tolerance=quiet)
             ev, sec = run(cfg)
             if ref is None:
                 ref = ev
             row = {"cutoff_hz": cutoff, "max_filter_substeps": cap, "filter_substep_fraction": frac,
+                   "filter_quiet_tolerance": quiet,
                    "simulate_s": round(sec, 2), **compare(ev, ref, camera.width * camera.height, camera.width,
                                                           int(times[-1]))}
             rows.append(row)
-            print(f"  cutoff {cutoff:5.0f} Hz, {cap:2d} sub-steps (tau/{1 / frac:.0f}): simulate {sec:6.2f} s, "
+            print(f"  cutoff {cutoff:5.0f} Hz, {cap:2d} sub-steps (tau/{1 / frac:.0f}), quiet tolerance {quiet:g}: "
+                  f"simulate {sec:6.2f} s, "
                   f"{row['events']:9,d} events ({row['events_vs_ref']:.4f} x ref), count error "
                   f"{100 * row['count_error']:5.2f} %, same-count pixels {100 * row['pixels_same_count']:5.1f} %, "
                   f"|dt| median {row['dt_median_us']:5.1f} us, p95 {row['dt_p95_us']:6.1f} us", flush=True)

@@ -70,6 +70,47 @@ def test_state_roundtrip_continues_identically(rng):
         EventSimulator(32, 24, BUSY, seed=10).state = snap
 
 
+def _walking_all(sim: EventSimulator) -> EventSimulator:
+    """The kernels' verification switch: every pixel walked, none committed by the vectorised passes."""
+    from simulator import _kernels as K
+
+    sim._prm[K.PRM["walk_all"]] = 1.0
+    return sim
+
+
+def test_vectorised_passes_only_speed_up_the_walk(rng):
+    """Walking every pixel gives the events the passes give (sub-steps, noise, hot and dead pixels, refractory).
+
+    With ``filter_quiet_tolerance`` 0 the passes commit only what the walk would: stream and state are
+    identical (leak off: the walk re-anchors the drifting reference of a pixel it visits, which rounds
+    differently). With a tolerance, quiet pixels advance in one step and the states part within it, so from
+    a common state every interval's events must be identical.
+    """
+    frames, t = moving_scene(rng, n=40)
+    frames = frames * np.float32(3.0)  # brights at full bandwidth, darks near the knee: counts 2 to 4
+    exact = dataclasses.replace(BUSY, leak_rate_hz=0.0, filter_quiet_tolerance=0.0)
+    a = EventSimulator(32, 24, exact, seed=4)
+    b = _walking_all(EventSimulator(32, 24, exact, seed=4))
+    ev_a, ev_b = a.feed(frames, t), b.feed(frames, t)
+    assert len(ev_a) > 2000 and np.array_equal(ev_a, ev_b)
+    for k in ("lpf", "ref", "noise_count", "ev_count"):
+        assert np.array_equal(a.state[k], b.state[k], equal_nan=True), k
+
+    cfg = dataclasses.replace(BUSY, filter_quiet_tolerance=1e-3)
+    run = EventSimulator(32, 24, cfg, seed=4)
+    run.feed(frames[:2], t[:2])
+    parted = 0
+    for k in range(2, len(t)):
+        snap = run.state
+        walk = _walking_all(EventSimulator(32, 24, cfg, seed=4))
+        walk.state = snap
+        ev_w = walk.feed(frames[k], int(t[k]))
+        ev_r = run.feed(frames[k], int(t[k]))
+        assert np.array_equal(ev_r, ev_w), k
+        parted += int(np.sum(run.state["lpf"] != walk.state["lpf"]))
+    assert parted > 100  # quiet pixels did take one step (else this part proves nothing)
+
+
 def test_buffer_overflow_resumes_exactly(rng):
     frames, t = moving_scene(rng, n=25)
     frames = frames ** 3

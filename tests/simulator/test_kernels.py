@@ -1,10 +1,12 @@
-"""The kernels' own elementary functions against libm (they replace it on the per-event paths)."""
+"""The kernels: their elementary functions against libm, and the walk against what it loads."""
 
+import dataclasses
 import math
 
 import numpy as np
 from numba import njit
 
+from simulator import EventSimulator, SimulatorConfig
 from simulator import _kernels as K
 
 
@@ -57,7 +59,7 @@ def test_passes_filter_in_float64_like_the_walk():
     x0 = np.full(n, -0.003147424, f32)  # values met in a paper scene, whose float32 difference is inexact
     la = np.full(n, -0.029239774, f32)
     x1 = x0.astype(np.float64)
-    knee, frac = 0.1, 1.0 / 3.0
+    knee = 0.1
     bw = (float(i[0]) + knee) / (1.0 + knee)
     zeros, far = np.zeros(n), np.full(n, np.inf)
     band = np.full(n, 10.0, f32)
@@ -69,20 +71,12 @@ def test_passes_filter_in_float64_like_the_walk():
             lv = float(x0[0]) + (lv - float(x0[0])) * math.exp(-a)
         return lv
 
-    # one step, series range (a < 0.5): _single_tile and _pass_filter
-    a_max = 0.3
-    out = np.zeros(n)
-    K._single_tile(i, 1.0, knee, a_max, 1.0, 100.0, i, x0, la, x1, ref32, band, band, zeros, drift, far, out)
-    np.testing.assert_allclose(out, expected(a_max * bw, 1), rtol=0, atol=1e-13)
-    out = np.zeros(n)
-    K._pass_filter(i, 1.0, knee, a_max, 1.0, i, x0, la, x1, out)
-    np.testing.assert_allclose(out, expected(a_max * bw, 1), rtol=0, atol=1e-13)
-    # four sub-steps with the exponential (a >= 0.5 each)
-    dt, omega0 = 3.57e-3, 2 * math.pi * 383.0
-    out = np.zeros(n)
-    K._mt_0_4_f_e(i, 1.0, knee, dt, omega0, 1.0 / frac, 4, 0.0, 3570.0, i, x0, la, x1, ref32, band, band, zeros,
-                  drift, far, out)
-    np.testing.assert_allclose(out, expected(dt * omega0 / 4 * bw, 4), rtol=0, atol=1e-13)
+    # one step: the series (a < 0.5, no sub-steps) and the exponential (a >= 0.5, a frame with sub-steps, in
+    # which a static pixel far from its thresholds is quiet and exact in one step)
+    for a_max, fn in ((0.3, K._pass_one_s), (3.57e-3 * 2 * math.pi * 383.0, K._pass_one_em)):
+        out = np.zeros(n)
+        fn(i, 1.0, knee, a_max, 3.0, 4.0, 1e-3, 0.0, 100.0, i, x0, la, x1, ref32, band, band, zeros, drift, far, out)
+        np.testing.assert_allclose(out, expected(a_max * bw, 1), rtol=0, atol=1e-13)
 
 
 @njit(cache=False, fastmath=K._FM, error_model="numpy")
@@ -95,12 +89,12 @@ def _drifts_as_the_walk(idx, key, leak_rate, cpos, ev_count, jitter):
     return out
 
 
-def test_walk_preparations_match_the_draws_and_the_pass_bit_for_bit():
+def test_walk_preparations_match_the_draws_bit_for_bit():
     """The walk loads what _next_drifts and _walk_chains computed beforehand: they must be its own values.
 
     Drifts: equal to ``_leak_drift`` at the pixel's next event (jitter on and off, a pixel without leak).
-    Filter: the signal after the last sub-step equals the vectorised pass's (``_mt_0_4_f_e``), which the
-    walk reproduces operation for operation, on pixels with differing intensities and counts.
+    Filter: the walk gives the same events and state when it computes every sub-step itself (chains
+    marked absent) as when it loads them, on pixels with differing intensities, lags and counts.
     """
     rng = np.random.default_rng(3)
     n = 300
@@ -115,28 +109,44 @@ def test_walk_preparations_match_the_draws_and_the_pass_bit_for_bit():
         dn = np.zeros(m)
         K._next_drifts(idx, 0, n, key, rate, cpos, evc, jitter, dn, np.zeros((8, m)))
         assert np.array_equal(dn[:n], _drifts_as_the_walk(idx, key, rate, cpos, evc, jitter))
+
     f32 = np.float32
-    fr = rng.uniform(0.0, 1.3, m).astype(f32)
-    ip = (fr * rng.uniform(0.8, 1.2, m)).astype(f32)
-    xp = np.log(np.maximum(ip, 1e-3)).astype(f32)
-    lp = (xp * rng.uniform(2.5, 10.0, m) - 0.01).astype(f32)  # > 2x apart: L0 - x0 inexact in float32
-    x1 = np.log(np.maximum(fr, 1e-3)).astype(np.float64)
-    knee, dt, omega0 = 0.078, 3.57e-3, 2 * math.pi * 383.0
-    prm = np.zeros(len(K.PRM))
-    prm[K.PRM["scale"]], prm[K.PRM["knee"]], prm[K.PRM["omega0"]] = 1.0, knee, omega0
-    prm[K.PRM["substep_frac"]], prm[K.PRM["max_substeps"]] = 1.0 / 3.0, 4
-    lw = np.zeros((9, m))
-    K._walk_chains(idx, 0, n, fr, prm, dt, ip, xp, lp, x1, np.zeros((8, m)), lw)
-    wide = np.full(n, 1e3, f32)
-    lb = np.zeros(n)
-    K._mt_0_4_f_e(fr[idx], 1.0, knee, dt, omega0, 3.0, 4, 0.0, 3570.0, ip[idx], xp[idx], lp[idx], x1[idx],
-                  np.zeros(n, f32), wide, wide, np.zeros(n), np.zeros(n, f32), np.full(n, np.inf), lb)
-    bw = np.minimum((np.maximum(fr[idx], ip[idx]).astype(np.float64) + knee) / (1 + knee), 1.0)
-    count = np.clip(np.ceil(dt * omega0 * bw * 3.0), 1, 4).astype(int)
-    assert set(count.tolist()) >= {2, 4} and np.all(lw[8, :n] == 1.0)
-    multi = count >= 2  # the walk uses the chains for pixels with sub-steps
-    last = lw[count - 1, np.arange(n)]
-    assert np.array_equal(last[multi], lb[multi])
+    f0 = rng.uniform(0.0, 1.3, m).astype(f32)
+    f1 = (f0 * np.exp(rng.normal(0.0, 0.8, m))).astype(f32)
+    for cap in (4, 16):  # 16: pixels beyond the chains' 8 sub-steps are computed in the walk either way
+        cfg = dataclasses.replace(SimulatorConfig(), cutoff_hz=383.0, filter_substep_fraction=1.0,
+                                  max_filter_substeps=cap, shot_noise_rate_hz=20.0, refractory_us=200.0)
+        sim = EventSimulator(m, 1, cfg, seed=5)
+        sim.feed(f0[None], 0)
+        st = {k: v for k, v in sim.state.items() if isinstance(v, np.ndarray)}
+        st["lpf"] = (st["x_prev"] + rng.normal(0.0, 0.3, m)).astype(f32)  # lags of both signs
+        pp, prm = sim._pix, sim._prm
+        knee, omega0 = prm[K.PRM["knee"]], prm[K.PRM["omega0"]]
+        t1 = 3570
+        dt = t1 * 1e-6
+        x1 = np.array([K.lin_log(float(v), knee, prm[K.PRM["log_knee"]], prm[K.PRM["log_floor"]]) for v in f1])
+        counts = np.array([K._substeps(float(st["i_prev"][p]), float(f1[p]), knee, 1.0 / (1.0 + knee), dt * omega0,
+                                       dt, omega0, 1.0, cap)[0] for p in idx])
+        assert {1, 2, 4} <= set(counts.astype(int).tolist()) and (cap == 4 or counts.max() > 8)
+        results = []
+        for chains in (True, False):
+            s = {k: v.copy() for k, v in st.items()}
+            lw = np.zeros((9, m))
+            K._walk_chains(idx, 0, n, f1, prm, dt, s["i_prev"], s["x_prev"], s["lpf"], x1, np.zeros((8, m)), lw)
+            assert np.array_equal(lw[8, :n] == 1.0, counts <= 8)
+            if not chains:
+                lw[8] = 0.0
+            buf_t, buf_pix, buf_p = np.zeros(1 << 16, np.int64), np.zeros(1 << 16, np.int32), np.zeros(1 << 16, np.int8)
+            fill, stop = K._walk_pixels(idx, 0, n, f1, 0, t1, prm, sim._key, pp.cpos, pp.cneg, pp.leak_rate,
+                                        pp.noise_rate, pp.p_on, pp.flags, s["i_prev"], s["x_prev"], s["lpf"], s["ref"],
+                                        s["t_ref"], s["drift"], s["refr_until"], s["noise_next"], s["noise_count"],
+                                        s["ev_count"], x1, np.zeros(m), lw, 0, 1 << 16, 0, buf_t, buf_pix, buf_p)
+            assert stop == -1 and fill > 100
+            results.append((buf_t[:fill], buf_pix[:fill], buf_p[:fill], s))
+        (t_a, x_a, p_a, s_a), (t_b, x_b, p_b, s_b) = results
+        assert np.array_equal(t_a, t_b) and np.array_equal(x_a, x_b) and np.array_equal(p_a, p_b)
+        for k in s_a:
+            assert np.array_equal(s_a[k], s_b[k], equal_nan=True), k
 
 
 def test_walk_list_skips_quiet_words_and_lists_every_other_pixel():

@@ -157,3 +157,48 @@ def test_filter_substeps_follow_intensity_dependent_bandwidth():
     dim, bright = ev[ev["x"] == 0], ev[ev["x"] == 1]
     assert len(dim) == len(bright) == 2
     assert np.all(dim["t"] > bright["t"])
+
+
+def _fine_filter(i0: np.ndarray, i1: np.ndarray, l0: np.ndarray, knee: float, a_max: float, n: int = 4096):
+    """The photoreceptor filter over one interval in ``n`` sub-steps (the reference: a converged integration)."""
+    ll = lambda i: np.where(i >= knee, np.log(np.maximum(i, 1e-30)), math.log(knee) + (i - knee) / knee)  # noqa: E731
+    x0, x1 = ll(i0), ll(i1)
+    lv, xa = l0, x0
+    for j in range(n):
+        xb = x0 + (x1 - x0) * (j + 1) / n
+        a = a_max / n * np.minimum(1.0, (i0 + (i1 - i0) * (j + 0.5) / n + knee) / (1.0 + knee))
+        e = np.exp(-a)
+        lv = xb - (xb - xa) * (1 - e) / a + (lv - xa) * e
+        xa = xb
+    return lv
+
+
+def test_quiet_pixels_take_one_step_only_within_the_tolerance():
+    """Quiet pixels' filter against a converged integration, on intensities changing by e^N(0, 0.4) a frame.
+
+    Two intervals (the second starts with the filter's lag), no events (huge thresholds): every pixel is
+    quiet. With the tolerance, those whose one-step error bound exceeds it take their sub-steps, and the
+    error stays near the tolerance; one step everywhere is far off, sub-steps everywhere far better.
+    """
+    rng = np.random.default_rng(0)
+    w = 2000
+    knee, cutoff, dt = 0.078, 383.0, 3570
+    i0 = np.exp(rng.uniform(-4.0, 0.5, w)).astype(np.float32)
+    i1 = (i0 * np.exp(rng.normal(0.0, 0.4, w))).astype(np.float32)
+    i2 = (i1 * np.exp(rng.normal(0.0, 0.4, w))).astype(np.float32)
+    a_max = dt * 1e-6 * 2 * math.pi * cutoff
+    f64 = [v.astype(np.float64) for v in (i0, i1, i2)]
+    x0 = np.where(f64[0] >= knee, np.log(f64[0]), math.log(knee) + (f64[0] - knee) / knee)
+    ref = _fine_filter(f64[1], f64[2], _fine_filter(f64[0], f64[1], x0, knee, a_max), knee, a_max)
+    tol = 1e-3
+    errors = {}
+    for quiet_tol in (tol, 1e9, 0.0):
+        cfg = dataclasses.replace(IDEAL, pos_threshold=50.0, neg_threshold=50.0, cutoff_hz=cutoff,
+                                  lin_log_threshold=knee, filter_substep_fraction=1 / 12, max_filter_substeps=64,
+                                  filter_quiet_tolerance=quiet_tol)
+        sim = EventSimulator(w, 1, cfg, seed=0)
+        assert len(sim.feed(np.stack([i0[None], i1[None], i2[None]]), np.array([0, dt, 2 * dt]))) == 0
+        errors[quiet_tol] = np.abs(sim.state["lpf"].astype(np.float64) - ref)
+    assert errors[tol].max() < 2.5 * tol and errors[tol].mean() < 0.3 * tol
+    assert errors[1e9].max() > 20 * tol
+    assert errors[0.0].max() < 0.1 * tol
