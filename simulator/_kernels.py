@@ -437,18 +437,19 @@ def _substeps(i0, i1, knee, inv1k, a_max, dt, omega0, inv_frac, max_sub):
 def _one_step(use_exp, i0, i1, x0, x1, la, knee, inv1k, a_max):
     """(filtered signal at t1 after one exact step at the middle bandwidth, that step's exponent).
 
-    The coefficients are :func:`_filter_coeffs`' (both branches evaluated, one selected: the walk's values);
-    without ``use_exp`` (frames with ``a_max < 0.5``) only the series is evaluated.
+    The pass and the walk both take it. ``use_exp`` (frames with ``a_max >= 0.5``): ``e^-a`` by
+    :func:`_exp_neg` and ``(1 - e^-a) / a`` from it for every ``a`` (the cancellation in ``1 - e^-a`` costs
+    at most 2e-16 / a relative, 2e-10 at the cut-off 1e-6, far below the float32 state's rounding); else the
+    series alone (:func:`_phi_series`, a < 0.5).
     """
     bw = (0.5 * (i0 + i1) + knee) * inv1k
     a = a_max * (bw if bw < 1.0 else 1.0)
-    phi = _phi_series(a)
-    e = 1.0 - a * phi
     if use_exp:
-        small = a < 0.5
-        ex = _exp_neg(a)
-        e = e if small else ex
-        phi = phi if small else (1.0 - ex) / a
+        e = _exp_neg(a)
+        phi = (1.0 - e) / a if a > 1e-6 else 1.0 - 0.5 * a
+    else:
+        phi = _phi_series(a)
+        e = 1.0 - a * phi
     return x1 - (x1 - x0) * phi + (la - x0) * e, a
 
 
