@@ -435,7 +435,7 @@ def _substeps(i0, i1, knee, inv1k, a_max, dt, omega0, inv_frac, max_sub):
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
 def _one_step(use_exp, i0, i1, x0, x1, la, knee, inv1k, a_max):
-    """(filtered signal at t1 after one exact step at the middle bandwidth, that step's exponent).
+    """(filtered signal at t1 after one exact step at the middle bandwidth, its exponent a, e^-a).
 
     The pass and the walk both take it. ``use_exp`` (frames with ``a_max >= 0.5``): ``e^-a`` by
     :func:`_exp_neg` and ``(1 - e^-a) / a`` from it for every ``a`` (the cancellation in ``1 - e^-a`` costs
@@ -450,7 +450,7 @@ def _one_step(use_exp, i0, i1, x0, x1, la, knee, inv1k, a_max):
     else:
         phi = _phi_series(a)
         e = 1.0 - a * phi
-    return x1 - (x1 - x0) * phi + (la - x0) * e, a
+    return x1 - (x1 - x0) * phi + (la - x0) * e, a, e
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
@@ -470,8 +470,8 @@ def _one_step_suffices(i0, i1, x0, x1, knee, inv1k, a_max, a, quiet_tol):
 
 
 #: Margin (log units) of the quiet test of pixels with sub-steps: far above the rounding of their nodes
-#: (their coefficients' errors, ~3e-11, times differences the band keeps below ~1).
-_HULL_MARGIN = 1e-9
+#: and of the bound's e^-a (their coefficients' errors, ~3e-11, times differences of a few log units).
+_HULL_MARGIN = 1e-8
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
@@ -485,7 +485,10 @@ def _pass_one(use_exp, multi, frame, scale, knee, a_max, inv_frac, max_sub, quie
     (only in ``multi`` frames) is quiet when the range its signal cannot leave is inside the band at t0 and
     t1 (the reference is linear): each sub-step's end is a convex combination of its start and the input's
     two ends (weights ``e^-a``, ``phi - e^-a``, ``1 - phi``), so every node stays between L0, X0 and X1 and
-    none can fire. It then advances in one step where that step's error is within ``quiet_tol``
+    none can fire. Where the signal lags a monotone input (``L0 <= X0 <= X1`` or the mirror) the nodes move
+    monotonically towards it and the last is at most ``X1 - e^-A (X1 - L0)``, ``A`` the sum of the
+    sub-steps' exponents, which is at most the one step's ``a`` (the bandwidth is linear in t, clipped at 1:
+    concave), so ``X1 - e^-a (X1 - L0)`` bounds them all. It then advances in one step where that step's error is within ``quiet_tol``
     (:func:`_one_step_suffices`); otherwise it is walked with its sub-steps.
     """
     inv1k = 1.0 / (1.0 + knee)
@@ -496,7 +499,7 @@ def _pass_one(use_exp, multi, frame, scale, knee, a_max, inv_frac, max_sub, quie
         x0 = np.float64(x_prev[q])
         x1 = s_x1[q]
         la = np.float64(lpf[q])
-        lb, a = _one_step(use_exp, i0, i1, x0, x1, la, knee, inv1k, a_max)
+        lb, a, e = _one_step(use_exp, i0, i1, x0, x1, la, knee, inv1k, a_max)
         d = float(drift[q])
         rf = float(ref[q])
         rf1 = rf - d * ((t1f - t_ref[q]) * 1e-6)
@@ -513,6 +516,9 @@ def _pass_one(use_exp, multi, frame, scale, knee, a_max, inv_frac, max_sub, quie
             lo = la if la < lo else lo
             hi = x0 if x0 > x1 else x1
             hi = la if la > hi else hi
+            far = x1 - e * (x1 - la)  # the nodes' far bound when the signal only follows the input
+            hi = far if la <= x0 and x0 <= x1 else hi
+            lo = far if la >= x0 and x0 >= x1 else lo
             cpm = cp - _HULL_MARGIN
             cnm = _HULL_MARGIN - cn
             hull = hi - rf0 < cpm and hi - rf1 < cpm and lo - rf0 > cnm and lo - rf1 > cnm
@@ -614,12 +620,12 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
             nseg = int(nsegf)
             inv_n = 1.0 / nsegf
             if nseg == 1:  # the pass's step
-                lb, _ = _one_step(a_max >= 0.5, i0, i1, x0, x1, la, knee, inv1k, a_max)
+                lb, _, _ = _one_step(a_max >= 0.5, i0, i1, x0, x1, la, knee, inv1k, a_max)
             else:
                 lb = la  # per segment below (from _walk_chains)
                 av = s_lw[8, jj] > 0.0
         elif filt:
-            lb, _ = _one_step(a_max >= 0.5, i0, i1, x0, x1, la, knee, inv1k, a_max)
+            lb, _, _ = _one_step(a_max >= 0.5, i0, i1, x0, x1, la, knee, inv1k, a_max)
         else:
             lb = x1
         h = dt * inv_n

@@ -105,7 +105,8 @@ class SimulatorConfig:
             is inside its threshold band) needs only its signal at the interval's end: it advances in one
             step where that step's first-order error bound (change of the exponent x change of the input /
             (12 + 2 a^2), log units) is within this tolerance, instead of its sub-steps. 0: never (every
-            pixel takes its sub-steps).
+            pixel takes its sub-steps: the previous model exactly, ~5x slower). Against a fine reference
+            (tests/perf/perf_substeps.py) 1e-3 and 1e-2 time the events as 0 does.
         leak_rate_hz: mean rate of leak ON events: the reference drifts down by C+ every 1/rate seconds.
         leak_jitter: spread of each leak interval: at every event of a pixel its drift speed is redrawn as
             ``rate * C+ / m`` with m log-normal of mean 1 and this log standard deviation.
