@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import json
 import os
 import time
@@ -264,6 +265,14 @@ def _renderer(cfg: GenerateConfig) -> Any:
                    lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
 
 
+def _fills(renderer: Any) -> bool:
+    """Whether ``renderer.render`` takes an ``out`` array to fill (an optional part of the renderer API)."""
+    try:
+        return "out" in inspect.signature(renderer.render).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def preflight(cfg: GenerateConfig) -> None:
     """Resolve every named part of a config (sensor, scan, renderer, source, simulator) before any work.
 
@@ -328,11 +337,15 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     final.parent.mkdir(parents=True, exist_ok=True)
     n_events = 0
     n_pos = 0
+    # one frame buffer for all the chunks (a fresh array a chunk costs its page faults every time)
+    buf = np.empty((int(cfg.chunk_frames), camera.height, camera.width), np.float32) if _fills(renderer) else None
     with SceneWriter(final, width=camera.width, height=camera.height) as writer:
         writer.write_calibration(camera)
         for start in range(0, len(times), int(cfg.chunk_frames)):
             t_chunk = times[start:start + int(cfg.chunk_frames)]
-            frames = renderer.render(scaled, camera, traj.rotations(t_chunk))
+            R = traj.rotations(t_chunk)
+            frames = renderer.render(scaled, camera, R) if buf is None else \
+                renderer.render(scaled, camera, R, out=buf[:len(t_chunk)])
             t0 = stages.add("render", t0)
             ev = sim.feed(frames, t_chunk)
             t0 = stages.add("simulate", t0)

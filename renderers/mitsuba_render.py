@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from panoscan.errors import MissingDependencyError, PanoScanError, unknown_name
-from renderers.remap import check_panorama, check_rotations, pad_level
+from renderers.remap import check_out, check_panorama, check_rotations, pad_level
 
 __all__ = ["MitsubaConfig", "MitsubaRenderer", "mitsuba_envmap_layout", "import_mitsuba"]
 
@@ -213,24 +213,27 @@ class MitsubaRenderer:
         self._scenes[key] = (ref, scene, params, virtual)
         return scene, params, virtual
 
-    def render(self, panorama: np.ndarray, camera: Any, rotations: np.ndarray) -> np.ndarray:
+    def render(self, panorama: np.ndarray, camera: Any, rotations: np.ndarray, out: np.ndarray | None = None
+               ) -> np.ndarray:
         """Render one frame per rotation.
 
         Args:
             panorama: H x W (W = 2H) float32 linear luminance (DESIGN.md equirectangular mapping).
             camera: a :class:`panoscan.geometry.Camera`.
             rotations: ``[T, 3, 3]`` camera-to-world rotations.
+            out: optional ``[T, h, w]`` C-contiguous float32 array to fill and return.
 
         Returns:
-            ``[T, h, w]`` float32 linear luminance frames.
+            ``[T, h, w]`` float32 linear luminance frames (``out`` when given).
 
         Raises:
             MissingDependencyError: Mitsuba is not installed.
-            PanoScanError: bad panorama or rotations, or a lens too wide for a pinhole image.
+            PanoScanError: bad panorama, rotations or ``out``, or a lens too wide for a pinhole image.
         """
         pano = check_panorama(panorama)
         R = check_rotations(rotations)
-        out = np.empty((len(R), camera.height, camera.width), dtype=np.float32)
+        shape = (len(R), camera.height, camera.width)
+        out = np.empty(shape, dtype=np.float32) if out is None else check_out(out, shape)
         if len(R) == 0:
             return out
         source = panorama if pano is panorama else getattr(panorama, "luminance", panorama)

@@ -71,8 +71,11 @@ class RemapConfig:
     threads: int = 0
 
 
-def check_panorama(panorama: Any) -> np.ndarray:
+def check_panorama(panorama: Any, *, finite: bool = True) -> np.ndarray:
     """The H x W float32 luminance of a panorama array (or :class:`~renderers.panorama.Panorama`).
+
+    ``finite=False`` leaves the scan for NaN / Inf to the caller (a renderer does it once per panorama,
+    when it builds what it samples, not at every call: 3.3 ms a call on a 2048 x 4096 panorama).
 
     Raises:
         PanoScanError: not 2-D, not W = 2H, too small, or not finite.
@@ -82,9 +85,24 @@ def check_panorama(panorama: Any) -> np.ndarray:
     if arr.ndim != 2 or arr.shape[1] != 2 * arr.shape[0] or arr.shape[0] < 2:
         raise PanoScanError(f"panorama must be an H x W luminance array with W = 2H, got shape {arr.shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float32)
-    if not np.isfinite(arr).all():
-        raise PanoScanError("panorama holds NaN or Inf values (expected finite linear luminance)")
+    if finite:
+        check_finite(arr)
     return arr
+
+
+def check_finite(pano: np.ndarray) -> None:
+    """Raise when the panorama holds NaN or Inf values."""
+    if not np.isfinite(pano).all():
+        raise PanoScanError("panorama holds NaN or Inf values (expected finite linear luminance)")
+
+
+def check_out(out: Any, shape: tuple[int, int, int]) -> np.ndarray:
+    """``out`` as the C-contiguous float32 array of ``shape`` a renderer fills, or a clear error."""
+    if not (isinstance(out, np.ndarray) and out.dtype == np.float32 and out.shape == shape
+            and out.flags.c_contiguous and out.flags.writeable):
+        got = f"{out.dtype} {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
+        raise PanoScanError(f"out must be a writeable C-contiguous float32 array of shape {shape}, got {got}")
+    return out
 
 
 def check_rotations(rotations: Any) -> np.ndarray:
@@ -414,6 +432,7 @@ class RemapRenderer:
         hit = self._pyramids.get(key)
         if hit is not None and hit[0]() is source and hit[1] == fp:
             return hit[2]
+        check_finite(pano)
         aa = self.config.antialias
         if star is None:
             lat = build_pyramid(pano, self._max_levels())
@@ -521,37 +540,41 @@ class RemapRenderer:
         return self._table(camera, int(height), self._n_levels(int(height)))[1]
 
     # ------------------------------------------------------------------------------------------ render
-    def render(self, panorama: np.ndarray, camera: Any, rotations: np.ndarray) -> np.ndarray:
+    def render(self, panorama: np.ndarray, camera: Any, rotations: np.ndarray, out: np.ndarray | None = None
+               ) -> np.ndarray:
         """Render one frame per rotation.
 
         Args:
             panorama: H x W (W = 2H) float32 linear luminance (DESIGN.md equirectangular mapping).
             camera: a :class:`panoscan.geometry.Camera`.
             rotations: ``[T, 3, 3]`` camera-to-world rotations.
+            out: optional ``[T, h, w]`` C-contiguous float32 array to fill and return (a caller rendering
+                chunk after chunk reuses one instead of paying a fresh array's page faults each time).
 
         Returns:
-            ``[T, h, w]`` float32 linear luminance frames.
+            ``[T, h, w]`` float32 linear luminance frames (``out`` when given).
 
         Raises:
-            PanoScanError: bad panorama or rotations.
+            PanoScanError: bad panorama, rotations or ``out``.
         """
-        pano = check_panorama(panorama)
+        pano = check_panorama(panorama, finite=False)  # the NaN / Inf scan: once, with the pyramid
         R = check_rotations(rotations)
         source = panorama if pano is panorama else getattr(panorama, "luminance", panorama)
         (bear, ell, l0, frac, thr), star = self._table(camera, pano.shape[0], self._n_levels(pano.shape[0]))
         flat, offs, hs, ws, kmax, nk = self._pyramid(source, pano, star)
         lev = self._levels(l0, offs, hs, nk)
         h, w = camera.height, camera.width
-        out = np.empty((len(R), h * w), dtype=np.float32)
+        frames = np.empty((len(R), h, w), np.float32) if out is None else check_out(out, (len(R), h, w))
         if len(R) == 0:
-            return out.reshape(0, h, w)
+            return frames
+        flat_out = frames.reshape(len(R), h * w)
         previous = numba.get_num_threads()
         if self.config.threads:
             numba.set_num_threads(min(self.config.threads, numba.config.NUMBA_NUM_THREADS))
         try:
             _render_kernel(flat, offs, hs, ws, kmax, nk, bear, ell, l0, frac, thr, lev, self._plain_rows,
-                           star is not None, R.astype(np.float32), h, w, out)
+                           star is not None, R.astype(np.float32), h, w, flat_out)
         finally:
             if self.config.threads:
                 numba.set_num_threads(previous)
-        return out.reshape(len(R), h, w)
+        return frames

@@ -94,3 +94,8 @@ def test_deterministic(rotations):
     np.testing.assert_array_equal(a, b)
     c = MitsubaRenderer(spp=2).render(pano, cam, rotations[1:2])
     np.testing.assert_array_equal(a[1], c[0])
+    buf = np.zeros((2, 24, 32), np.float32)
+    assert MitsubaRenderer(spp=2).render(pano, cam, rotations[:2], out=buf) is buf
+    np.testing.assert_array_equal(buf, a)
+    with pytest.raises(PanoScanError, match="out must be"):
+        MitsubaRenderer(spp=2).render(pano, cam, rotations[:2], out=buf[:1])

@@ -175,6 +175,27 @@ def test_deterministic_no_mutation_and_batching(rotations, rng):
     np.testing.assert_allclose(r.render(pano, cam, rotations[:1]), 0.25, atol=1e-6)
 
 
+def test_render_fills_a_given_array(rotations, rng):
+    """``out`` receives the very frames a fresh array would, is returned, and is checked."""
+    pano = rng.random((64, 128)).astype(np.float32)
+    cam = Camera.preset("dvs128").with_size(32, 24)
+    r = RemapRenderer()
+    expect = r.render(pano, cam, rotations)
+    buf = np.full((len(rotations) + 2, 24, 32), np.nan, np.float32)
+    got = r.render(pano, cam, rotations, out=buf[:len(rotations)])
+    assert np.shares_memory(got, buf) and np.array_equal(got, expect)
+    assert np.isnan(buf[len(rotations):]).all()  # nothing written beyond
+    for bad in (np.zeros((len(rotations), 24, 32)), np.zeros((len(rotations), 32, 24), np.float32),
+                buf[:len(rotations), :, ::2], [[0.0]]):
+        with pytest.raises(PanoScanError, match="out must be"):
+            r.render(pano, cam, rotations, out=bad)
+    # the NaN scan runs once per panorama, with its pyramid: a new array with a NaN is still refused
+    bad_pano = pano.copy()
+    bad_pano[3, 5] = np.inf
+    with pytest.raises(PanoScanError, match="NaN or Inf"):
+        r.render(bad_pano, cam, rotations)
+
+
 @pytest.mark.parametrize("lod_spread", [0.0, 0.5])
 def test_plain_row_loop_equals_the_general_one(rng, lod_spread):
     # pitches from the equator to past 60 deg: some rows take the two-sample (per-pixel blends) or the
