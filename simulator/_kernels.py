@@ -182,6 +182,29 @@ def _exp_neg(a):
 
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _exp_neg8(a):
+    """``e^-a`` for ``a >= 0`` to 3e-10 relative (:func:`_exp_neg` with the series to r^8): the one filter step's.
+
+    Enough for a signal stored in float32 (6e-8) and cheaper in the pass that evaluates it for every pixel.
+    """
+    z = -a if a < 708.0 else -708.0
+    kd = z * 1.4426950408889634 + _ROUND
+    k = kd - _ROUND
+    r = (z - k * _LN2_HI) - k * _LN2_LO
+    p = 1.0 / 40320.0
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    p = p * r + 1.0
+    p = p * r + 1.0
+    scale = _bits_f64((_f64_bits(kd) + np.int64(1023)) << np.int64(52))
+    return p * scale
+
+
 _SQRT2_BITS = np.int64(0x3FF6A09E667F3BCD)
 _MANT64 = np.int64(0x000FFFFFFFFFFFFF)
 _ONE64 = np.int64(0x3FF0000000000000)
@@ -438,15 +461,15 @@ def _one_step(use_exp, i0, i1, x0, x1, la, knee, inv1k, a_max):
     """(filtered signal at t1 after one exact step at the middle bandwidth, its exponent a, e^-a).
 
     The pass and the walk both take it. ``use_exp`` (frames with ``a_max >= 0.5``): ``e^-a`` by
-    :func:`_exp_neg` and ``(1 - e^-a) / a`` from it for every ``a`` (the cancellation in ``1 - e^-a`` costs
-    at most 2e-16 / a relative, 2e-10 at the cut-off 1e-6, far below the float32 state's rounding); else the
-    series alone (:func:`_phi_series`, a < 0.5).
+    :func:`_exp_neg8` (3e-10 relative) and ``(1 - e^-a) / a`` from it above ``a = 0.01``, its series to a^3
+    below (8e-11): 7e-10 relative at most from 1e-9 to 40 (tested), far below the float32 state's rounding;
+    else the series alone (:func:`_phi_series`, a < 0.5).
     """
     bw = (0.5 * (i0 + i1) + knee) * inv1k
     a = a_max * (bw if bw < 1.0 else 1.0)
     if use_exp:
-        e = _exp_neg(a)
-        phi = (1.0 - e) / a if a > 1e-6 else 1.0 - 0.5 * a
+        e = _exp_neg8(a)
+        phi = (1.0 - e) / a if a > 0.01 else 1.0 - a * (0.5 - a * (1.0 / 6.0 - a * (1.0 / 24.0)))
     else:
         phi = _phi_series(a)
         e = 1.0 - a * phi

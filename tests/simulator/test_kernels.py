@@ -19,8 +19,10 @@ def _apply(fn_id, xs):
             out[i] = K._log_u(x)
         elif fn_id == 1:
             out[i] = K._cos_2pi(x)
-        else:
+        elif fn_id == 2:
             out[i] = K._exp_neg(x)
+        else:
+            out[i] = K._exp_neg8(x)
     return out
 
 
@@ -44,6 +46,23 @@ def test_exp_neg_both_signs():
     got = _apply(2, a)
     ref = np.exp(-a)
     assert np.all(np.abs(got - ref) <= 4e-16 * ref + 1e-300)
+
+
+@njit(cache=False)
+def _one_step_phi(a_arr):
+    out = np.empty_like(a_arr)
+    for i in range(a_arr.shape[0]):  # x0 = L0 = 0, x1 = 1, bandwidth 1/2: the step gives 1 - phi(a)
+        lb, _, _ = K._one_step(True, 0.5, 0.5, 0.0, 1.0, 0.0, 0.0, 1.0, 2.0 * a_arr[i])
+        out[i] = 1.0 - lb
+    return out
+
+
+def test_exp_neg8_and_the_one_step_within_their_stated_precision():
+    a = np.concatenate([np.linspace(0.0, 40.0, 40001), np.random.default_rng(2).uniform(0.0, 5.0, 20000)])
+    rel = np.abs(_apply(3, a) / np.exp(-a) - 1.0)
+    assert rel.max() < 3e-10 and rel.max() > 1e-11  # the series to r^8: not the full one
+    a = np.geomspace(1e-9, 40.0, 20000)  # (1 - e^-a) / a of the one step, through the cut-off at 0.01
+    assert np.max(np.abs(_one_step_phi(a) / (-np.expm1(-a) / a) - 1.0)) < 1e-9
 
 
 def test_passes_filter_in_float64_like_the_walk():
