@@ -511,8 +511,9 @@ def _pass_one(use_exp, multi, frame, scale, knee, a_max, inv_frac, max_sub, quie
     none can fire. Where the signal lags a monotone input (``L0 <= X0 <= X1`` or the mirror) the nodes move
     monotonically towards it and the last is at most ``X1 - e^-A (X1 - L0)``, ``A`` the sum of the
     sub-steps' exponents, which is at most the one step's ``a`` (the bandwidth is linear in t, clipped at 1:
-    concave), so ``X1 - e^-a (X1 - L0)`` bounds them all. It then advances in one step where that step's error is within ``quiet_tol``
-    (:func:`_one_step_suffices`); otherwise it is walked with its sub-steps.
+    concave), so ``X1 - e^-a (X1 - L0)`` bounds them all. A quiet pixel advances in one step where that
+    step's error is within ``quiet_tol`` (:func:`_one_step_suffices`); otherwise it is walked with its
+    sub-steps (so is every pixel of a frame without a tolerance, ``quiet_tol = 0``).
     """
     inv1k = 1.0 / (1.0 + knee)
     for q in range(frame.shape[0]):
@@ -555,29 +556,29 @@ def _pass_one(use_exp, multi, frame, scale, knee, a_max, inv_frac, max_sub, quie
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def _pass_one_s(fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
     """:func:`_pass_one` with use_exp=False, multi=False."""
-    _pass_one(False, False, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr,
-              nn, lb)
+    _pass_one(False, False, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn,
+              tr, dr, nn, lb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def _pass_one_sm(fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
     """:func:`_pass_one` with use_exp=False, multi=True."""
-    _pass_one(False, True, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr,
-              nn, lb)
+    _pass_one(False, True, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn,
+              tr, dr, nn, lb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def _pass_one_e(fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
     """:func:`_pass_one` with use_exp=True, multi=False."""
-    _pass_one(True, False, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr,
-              nn, lb)
+    _pass_one(True, False, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn,
+              tr, dr, nn, lb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def _pass_one_em(fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr, nn, lb):
     """:func:`_pass_one` with use_exp=True, multi=True."""
-    _pass_one(True, True, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn, tr, dr,
-              nn, lb)
+    _pass_one(True, True, fr, scale, knee, a_max, inv_frac, max_sub, tol, t0f, t1f, ip, xp, lp, sx, rf, cp, cn,
+              tr, dr, nn, lb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
