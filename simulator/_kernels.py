@@ -477,18 +477,15 @@ def _one_step(use_exp, i0, i1, x0, x1, la, knee, inv1k, a_max):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM, inline="always")
-def _one_step_suffices(i0, i1, x0, x1, knee, inv1k, a_max, a, quiet_tol):
+def _one_step_suffices(b0, b1, x0, x1, a_max, a, quiet_tol):
     """Whether one filter step (exponent ``a`` at the middle bandwidth) is within ``quiet_tol`` of the filter.
 
     One step at the middle bandwidth is exact while the bandwidth is constant; to first order in the change
     ``da`` of the exponent over the interval its error is ``da dx F(a) / a`` (``dx`` the input's change,
     ``F(a) = (1 - e^-a) / (2a) - (1 - e^-a (1 + a)) / a^2``: ``da dx / 12`` for small ``a``,
-    ``da dx / (2 a^2)`` for large), below ``da dx / (12 + 2 a^2)``. A tolerance of 0 never allows it.
+    ``da dx / (2 a^2)`` for large), below ``da dx / (12 + 2 a^2)``. ``b0``, ``b1``: the bandwidths at the
+    interval's ends. A tolerance of 0 never allows it.
     """
-    b0 = (i0 + knee) * inv1k
-    b0 = b0 if b0 < 1.0 else 1.0
-    b1 = (i1 + knee) * inv1k
-    b1 = b1 if b1 < 1.0 else 1.0
     return quiet_tol > 0.0 and (a_max * abs(b1 - b0)) * abs(x1 - x0) <= quiet_tol * (12.0 + 2.0 * a * a)
 
 
@@ -532,9 +529,12 @@ def _pass_one(use_exp, multi, frame, scale, knee, a_max, inv_frac, max_sub, quie
         diff = lb - rf1
         ok = diff < cp and diff > -cn
         if multi:
-            ih = i0 if i0 > i1 else i1
-            bwh = (ih + knee) * inv1k
-            one = _n_substeps(a_max * (bwh if bwh < 1.0 else 1.0), inv_frac, max_sub) <= 1.0  # the walk's count
+            b0 = (i0 + knee) * inv1k
+            b0 = b0 if b0 < 1.0 else 1.0
+            b1 = (i1 + knee) * inv1k
+            b1 = b1 if b1 < 1.0 else 1.0
+            bwh = b0 if b0 > b1 else b1  # bw(max(I0, I1)), as the walk computes it (monotone rounding)
+            one = _n_substeps(a_max * bwh, inv_frac, max_sub) <= 1.0  # the walk's count
             rf0 = rf - d * ((t0f - t_ref[q]) * 1e-6)
             lo = x0 if x0 < x1 else x1
             lo = la if la < lo else lo
@@ -546,7 +546,7 @@ def _pass_one(use_exp, multi, frame, scale, knee, a_max, inv_frac, max_sub, quie
             cpm = cp - _HULL_MARGIN
             cnm = _HULL_MARGIN - cn
             hull = hi - rf0 < cpm and hi - rf1 < cpm and lo - rf0 > cnm and lo - rf1 > cnm
-            ok = ok if one else hull and _one_step_suffices(i0, i1, x0, x1, knee, inv1k, a_max, a, quiet_tol)
+            ok = ok if one else hull and _one_step_suffices(b0, b1, x0, x1, a_max, a, quiet_tol)
         ok = ok and noise_next[q] > t1f
         s_lb[q] = lb if ok else np.nan
 
