@@ -96,19 +96,41 @@ def test_vectorised_passes_only_speed_up_the_walk(rng):
     for k in ("lpf", "ref", "noise_count", "ev_count"):
         assert np.array_equal(a.state[k], b.state[k], equal_nan=True), k
 
-    cfg = dataclasses.replace(BUSY, filter_quiet_tolerance=1e-3)
-    run = EventSimulator(32, 24, cfg, seed=4)
+    assert _parted_intervals(frames, t, dataclasses.replace(BUSY, filter_quiet_tolerance=1e-3)) > 100
+
+
+def _parted_intervals(frames, t, cfg) -> int:
+    """Feed interval after interval; each from a common state with and without every pixel walked.
+
+    Asserts every interval's events are identical; returns how many pixel states parted (one-step pixels).
+    """
+    run = EventSimulator(frames.shape[2], frames.shape[1], cfg, seed=4)
     run.feed(frames[:2], t[:2])
     parted = 0
     for k in range(2, len(t)):
-        snap = run.state
-        walk = _walking_all(EventSimulator(32, 24, cfg, seed=4))
-        walk.state = snap
+        walk = _walking_all(EventSimulator(frames.shape[2], frames.shape[1], cfg, seed=4))
+        walk.state = run.state
         ev_w = walk.feed(frames[k], int(t[k]))
         ev_r = run.feed(frames[k], int(t[k]))
         assert np.array_equal(ev_r, ev_w), k
         parted += int(np.sum(run.state["lpf"] != walk.state["lpf"]))
-    assert parted > 100  # quiet pixels did take one step (else this part proves nothing)
+    return parted
+
+
+@pytest.mark.parametrize("fields", [dict(lin_log_threshold=0.0, cutoff_hz=400.0),  # pure log: a -> 0 in the dark
+                                    dict(max_filter_substeps=16, filter_substep_fraction=0.1, cutoff_hz=900.0),
+                                    dict(max_filter_substeps=1, cutoff_hz=900.0),
+                                    dict(filter_substep_fraction=0.6, cutoff_hz=90.0)])  # a_max 0.57: in [0.5, frac]
+def test_quiet_tests_hold_across_the_filter_settings(rng, fields):
+    """The quiet tests never hide an event, whatever the filter settings.
+
+    Pure log with very dark pixels, many sub-steps, none, and frames whose one step needs the exponential
+    without sub-steps.
+    """
+    frames, t = moving_scene(rng, n=16)
+    frames = frames * np.float32(2.0)
+    frames[:, :4] *= np.float32(1e-4)
+    _parted_intervals(frames, t, dataclasses.replace(SimulatorConfig(), **fields))
 
 
 def test_buffer_overflow_resumes_exactly(rng):
