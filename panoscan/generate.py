@@ -343,9 +343,8 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
         writer.write_calibration(camera)
         for start in range(0, len(times), int(cfg.chunk_frames)):
             t_chunk = times[start:start + int(cfg.chunk_frames)]
-            R = traj.rotations(t_chunk)
-            frames = renderer.render(scaled, camera, R) if buf is None else \
-                renderer.render(scaled, camera, R, out=buf[:len(t_chunk)])
+            fill = {} if buf is None else {"out": buf[:len(t_chunk)]}
+            frames = renderer.render(scaled, camera, traj.rotations(t_chunk), **fill)
             t0 = stages.add("render", t0)
             ev = sim.feed(frames, t_chunk)
             t0 = stages.add("simulate", t0)

@@ -153,16 +153,26 @@ _ROUND = 6755399441055744.0  # 1.5 * 2^52: adding it rounds to an integer, kept 
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _exp_neg(a):
-    """``e^-a`` for ``a > -708`` (relative error < 3e-16; e^-708 beyond a = 708); branch-free, vectorisable.
+def _exp_reduce(a):
+    """``(r, 2^k)`` with ``-a = k ln 2 + r``, |r| <= ln(2) / 2 (``-a`` clamped at -708); branch-free.
 
-    ``-a = k ln 2 + r`` with |r| <= ln(2) / 2; ``e^r`` by its Taylor series to r^12; ``2^k`` built from
-    the bits of ``k`` (rounded by adding 1.5 * 2^52).
+    ``k`` is rounded by adding 1.5 * 2^52 and ``2^k`` built from its bits: the common part of the
+    exponentials below, which differ only in their series for ``e^r``.
     """
     z = -a if a < 708.0 else -708.0
     kd = z * 1.4426950408889634 + _ROUND
     k = kd - _ROUND
     r = (z - k * _LN2_HI) - k * _LN2_LO
+    return r, _bits_f64((_f64_bits(kd) + np.int64(1023)) << np.int64(52))
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _exp_neg(a):
+    """``e^-a`` for ``a > -708`` (relative error < 3e-16; e^-708 beyond a = 708); branch-free, vectorisable.
+
+    :func:`_exp_reduce`, then ``e^r`` by its Taylor series to r^12.
+    """
+    r, scale = _exp_reduce(a)
     p = 1.0 / 479001600.0
     p = p * r + 1.0 / 39916800.0
     p = p * r + 1.0 / 3628800.0
@@ -176,10 +186,7 @@ def _exp_neg(a):
     p = p * r + 0.5
     p = p * r + 1.0
     p = p * r + 1.0
-    scale = _bits_f64((_f64_bits(kd) + np.int64(1023)) << np.int64(52))
     return p * scale
-
-
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -188,10 +195,7 @@ def _exp_neg8(a):
 
     Enough for a signal stored in float32 (6e-8) and cheaper in the pass that evaluates it for every pixel.
     """
-    z = -a if a < 708.0 else -708.0
-    kd = z * 1.4426950408889634 + _ROUND
-    k = kd - _ROUND
-    r = (z - k * _LN2_HI) - k * _LN2_LO
+    r, scale = _exp_reduce(a)
     p = 1.0 / 40320.0
     p = p * r + 1.0 / 5040.0
     p = p * r + 1.0 / 720.0
@@ -201,7 +205,6 @@ def _exp_neg8(a):
     p = p * r + 0.5
     p = p * r + 1.0
     p = p * r + 1.0
-    scale = _bits_f64((_f64_bits(kd) + np.int64(1023)) << np.int64(52))
     return p * scale
 
 
@@ -643,15 +646,13 @@ def _walk_pixels(s_idx, j0, j1, frame, t0_us, t1_us, prm, key, cpos, cneg, leak_
             nsegf = _n_substeps(a_max * (bwh if bwh < 1.0 else 1.0), inv_frac, max_sub)
             nseg = int(nsegf)
             inv_n = 1.0 / nsegf
-            if nseg == 1:  # the pass's step
-                lb, _, _ = _one_step(a_max >= 0.5, i0, i1, x0, x1, la, knee, inv1k, a_max)
-            else:
-                lb = la  # per segment below (from _walk_chains)
-                av = s_lw[8, jj] > 0.0
-        elif filt:
+        if not filt:
+            lb = x1
+        elif nseg == 1:  # the pass's step
             lb, _, _ = _one_step(a_max >= 0.5, i0, i1, x0, x1, la, knee, inv1k, a_max)
         else:
-            lb = x1
+            lb = la  # per segment below (from _walk_chains)
+            av = s_lw[8, jj] > 0.0
         h = dt * inv_n
         hw = h * omega0
         dxn = (x1 - x0) * inv_n
