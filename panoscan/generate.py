@@ -59,13 +59,13 @@ class GenerateConfig:
         threshold_diversity: draw contrast thresholds, noise and filter parameters per scene.
         sim_overrides: fixed overrides applied after the preset or the draw.
         gt_height: ground-truth panorama height (W = 2H).
-        max_px: the largest image motion of any sensor pixel between two rendered frames (a bound over
-            the sensor and the rotation axes, so the real motion is smaller). 1 pixel is v2e's rule (its
+        max_px: the largest image motion of any sensor pixel between two rendered frames (bounded along each
+            trajectory segment's own rotation axis: ``renderers.sampling``). 1 pixel is v2e's rule (its
             ``--auto_timestamp_resolution`` interpolates until the largest flow between frames is one
             pixel), the simulator the paper made PanoScan with; ESIM samples at 0.5. Against a 0.125-pixel
-            reference, a generator draw's per-pixel event counts differ by 0.43 % at 1 and 0.15 % at 0.5,
-            the p95 event-time error is 0.73 ms against 0.26 ms (tests/perf/perf_sampling.py), for
-            half the frames or fewer (2.4x fewer on a paper scene: tests/perf/perf_generate.py).
+            reference, a generator draw's per-pixel event counts differ by 0.49 % at 1 and 0.17 % at 0.5,
+            the p95 event-time error is 0.79 ms against 0.29 ms (tests/perf/perf_sampling.py), for half the
+            frames (4674 against 9286 on a paper scene's 360-degree sweep).
         min_rate_hz: the lowest render rate, whatever the motion.
         trajectory_rate_hz: sampling rate of the stored trajectory.
         white_level: the simulator input for the panorama's white: linear luminance is scaled by
@@ -146,8 +146,9 @@ def preset_config(name: str, **overrides: Any) -> GenerateConfig:
 #: 2: the remap renderer's angles in float32 (sample positions move by <= 2.5e-4 px), the simulator's
 #: passes in float64 like its walk (41 of 2.02 M events of a test clip moved). 3: the simulator's quiet
 #: pixels advance their filter in one step within ``filter_quiet_tolerance`` (a new field, so the hash moves
-#: anyway; the version says the algorithm changed with it).
-CONTENT_VERSION = 3
+#: anyway; the version says the algorithm changed with it). 4: render times bound each trajectory segment's
+#: image motion along its own rotation axis (``renderers.sampling.flow_speeds``), not the worst axis's.
+CONTENT_VERSION = 4
 
 
 def effective_defaults(cfg: GenerateConfig) -> dict[str, Any]:

@@ -56,7 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gt-height", type=int, help="ground-truth panorama height (width = 2 x height)")
     p.add_argument("--max-px", type=float, dest="max_px",
                    help="largest image motion in pixels between two rendered frames (the preset's by default, "
-                        "v2e's one pixel; 0.5 is ESIM's: about 2.4x the frames and the render cost for ~3x smaller "
+                        "v2e's one pixel; 0.5 is ESIM's: twice the frames and the render cost for ~3x smaller "
                         "event-time errors: tests/perf/perf_sampling.py)")
     p.add_argument("--frames", action="store_true", help="also store the rendered frames in each scene file")
     p.add_argument("--workers", type=int, default=1, help="local worker processes")

@@ -374,13 +374,13 @@ def test_kernel_note_names_what_the_estimate_holds():
 
 def test_max_px_sets_the_frame_spacing(tmp_path, capsys):
     # the tiny sensor's pixels are ~1 deg: motions this small lift the render rate above tiny's 200 Hz floor
-    # (which still holds while the sweep speeds up, so halving max_px more than doubles the frames)
+    # (which still holds while the sweep speeds up, so halving max_px doubles the frames a little less)
     frames = {}
     for mp in ("0.025", "0.05"):
         assert main(["generate", "--out", str(tmp_path / "ds"), "--preset", "tiny", "--n", "4", "--dry-run",
                      "--json", "--max-px", mp]) == 0
         frames[mp] = json.loads(capsys.readouterr().out)["frames_per_scene_mean"]
-    assert frames["0.05"] > 300 and 1.95 < frames["0.025"] / frames["0.05"] < 3.0, frames
+    assert frames["0.05"] > 300 and 1.85 < frames["0.025"] / frames["0.05"] <= 2.0 + 2 / frames["0.05"], frames
     assert main(["generate", "--out", str(tmp_path / "ds"), "--preset", "tiny", "--max-px", "0"]) == 1
     assert "max_px must be > 0, got 0.0" in capsys.readouterr().err
 

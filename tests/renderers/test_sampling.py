@@ -6,7 +6,7 @@ import pytest
 from panoscan.errors import PanoScanError
 from panoscan.geometry import Camera, matrix_to_quat, so3_exp
 from panoscan.trajectories import Trajectory, sample_scan
-from renderers.sampling import expected_frame_count, max_flow_gain, plan_render_times
+from renderers.sampling import expected_frame_count, flow_speeds, max_flow_gain, plan_render_times
 
 
 def max_displacement(camera, Ra, Rb, n=24):
@@ -57,11 +57,46 @@ def test_planned_frames_move_at_most_max_px(preset):
     moves2 = np.array([max_displacement(cam, R2[i], R2[i + 1]) for i in range(len(t2) - 1)])
     assert moves2.max() <= 0.5
     assert np.median(moves2) > 0.2
+    # the bound follows each segment's rotation axis, so the largest motion comes close to max_px
+    assert moves2.max() > 0.45
+
+
+def pinhole_flow(cam, w, n=257):
+    """Largest |d pixel / dt| over the sensor's pixel-edge rectangle for body rate w, by the textbook
+    rotational flow of normalised coordinates (x right, y down, z forward), on a dense grid with its corners."""
+    f = cam.fx
+    x = (np.linspace(-0.5, cam.width - 0.5, n) - cam.cx) / f
+    y = (np.linspace(-0.5, cam.height - 0.5, n) - cam.cy) / f
+    x, y = np.meshgrid(x, y)
+    u = x * y * w[0] - (1 + x * x) * w[1] + y * w[2]
+    v = (1 + y * y) * w[0] - x * y * w[1] - x * w[2]
+    return f * float(np.sqrt(u * u + v * v).max())
+
+
+def test_flow_speed_of_pinhole_is_the_rotational_flow():
+    cam = Camera.pinhole(64, 48, 60.0)
+    axes = np.vstack([np.eye(3), np.random.default_rng(0).normal(size=(20, 3))])
+    got = flow_speeds(cam, axes) / 1.02
+    want = np.array([pinhole_flow(cam, w) for w in axes])
+    np.testing.assert_allclose(got, want, rtol=2e-4)
+    # each axis is below the all-axes bound, yaw clearly so
+    assert np.all(got <= max_flow_gain(cam) / 1.02 * np.linalg.norm(axes, axis=1) * (1 + 1e-9))
+    assert got[1] < 0.95 * max_flow_gain(cam) / 1.02
+
+
+def test_flow_speed_bounds_the_motion_of_a_distorted_lens_tightly():
+    cam = Camera.preset("dvxplorer").with_size(160, 120)
+    rng = np.random.default_rng(1)
+    r = rng.normal(size=(40, 3))
+    r *= (1.0 / flow_speeds(cam, r))[:, None]  # rotations that move the fastest pixel by 1 (bound) pixel
+    moved = np.array([max_displacement(cam, np.eye(3), so3_exp(ri), n=81) for ri in r])
+    assert moved.max() <= 1.0
+    assert moved.min() > 0.95
 
 
 def test_rate_scales_with_speed_and_max_px():
     cam = Camera.pinhole(64, 48, 60.0)
-    g = max_flow_gain(cam)
+    g = float(flow_speeds(cam, np.array([[0.0, 1.0, 0.0]]))[0])  # per rad of yaw
     slow = plan_render_times(constant_yaw(0.0), cam)
     assert len(slow) == 101  # 1 s at the minimum rate
     fast = constant_yaw(90.0)
