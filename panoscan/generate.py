@@ -317,7 +317,9 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     n_src = len(source)
     key = (cfg.source, json.dumps(cfg.source_config, sort_keys=True), index, seeds["source"])
     if _CACHE.get("last_pano_key") != key:  # one slot: a dry run renders its panorama once
-        _CACHE["last_pano"] = source.panorama(index % n_src if n_src else index, seeds["source"])
+        pano = source.panorama(index % n_src if n_src else index, seeds["source"])
+        _CACHE["last_pano"] = dataclasses.replace(pano, rgb=None)  # the scan uses luminance only (~100 MB less)
+        del pano
         _CACHE["last_pano_key"] = key
     pano = _CACHE["last_pano"]
     lum = np.asarray(pano.luminance, dtype=np.float32)

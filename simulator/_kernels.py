@@ -1013,8 +1013,8 @@ def _walk_list(s_ok, s_idx, q0, q1, lo):
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
 def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rate, p_on, pflags,
                i_prev, x_prev, lpf, ref, t_ref, drift, refr_until, noise_next, noise_count, ev_count,
-               block_lo, block_hi, block_frame, block_start, phase, cap, buf_t, buf_pix, buf_p, block_n,
-               frame_end, s_x1, s_lb, s_ok, s_idx, s_dn, s_g, s_lw):
+               block_lo, block_hi, block_frame, block_start, phase, block_base, block_cap, buf_t, buf_pix, buf_p,
+               block_n, frame_end, s_x1, s_lb, s_ok, s_idx, s_dn, s_g, s_lw):
     """Advance the pixel blocks ``blocks`` through the frames of a chunk (``frames`` T x n_pixels).
 
     Frame ``k`` covers the interval ``(times[k], times[k + 1]]``. A block is a contiguous range of pixels
@@ -1028,8 +1028,9 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
 
     Per frame a block first runs the vectorised passes (the new signal of every pixel into the scratch
     ``s_*``, committed for the pixels without events) and sets ``phase[b] = 1``; then it walks the other
-    pixels from ``block_start[b]`` (listed in ``s_idx`` first), appending their events to ``buf_*[b * cap + block_n[b] ...]``, and
-    records ``frame_end[b, k] = block_n[b]``. Blocks start at frame ``block_frame[b]``. A block whose buffer
+    pixels from ``block_start[b]`` (listed in ``s_idx`` first), appending their events to
+    ``buf_*[block_base[b] + block_n[b] ...]`` (room for ``block_cap[b]`` events), and records
+    ``frame_end[b, k] = block_n[b]``. Blocks start at frame ``block_frame[b]``. A block whose buffer
     fills up stops before the pixel that did not fit (``block_frame[b]`` the frame, ``block_start[b]`` the
     pixel, its state untouched); a second call (larger buffers) resumes there.
     """
@@ -1038,7 +1039,8 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
         b = blocks[bi]
         lo = block_lo[b]
         hi = block_hi[b]
-        base = b * cap
+        base = block_base[b]
+        cap = block_cap[b]
         n = block_n[b]
         k = block_frame[b]
         while k < n_frames:
@@ -1071,7 +1073,7 @@ def run_blocks(blocks, frames, times, prm, key, cpos, cneg, leak_rate, noise_rat
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def gather_frames(k0, k1, buf_t, buf_pix, buf_p, cap, frame_end, times, offsets, width, npix, out):
+def gather_frames(k0, k1, buf_t, buf_pix, buf_p, block_base, frame_end, times, offsets, width, npix, out):
     """Write the events of frames ``k0`` to ``k1 - 1`` into ``out[offsets[k]:offsets[k + 1]]``, sorted.
 
     Order within a frame: (t, pixel index, generation order). The blocks hold pixels in increasing order
@@ -1090,7 +1092,7 @@ def gather_frames(k0, k1, buf_t, buf_pix, buf_p, cap, frame_end, times, offsets,
         if nbins <= 4 * total + 4096:
             counts = np.zeros(nbins + 1, np.int64)
             for b in range(nb):
-                base = b * cap
+                base = block_base[b]
                 s = base + (frame_end[b, k - 1] if k > 0 else 0)
                 for i in range(s, base + frame_end[b, k]):
                     counts[buf_t[i] - t0_us] += 1
@@ -1100,7 +1102,7 @@ def gather_frames(k0, k1, buf_t, buf_pix, buf_p, cap, frame_end, times, offsets,
                 counts[s] = acc
                 acc += c
             for b in range(nb):
-                base = b * cap
+                base = block_base[b]
                 s = base + (frame_end[b, k - 1] if k > 0 else 0)
                 for i in range(s, base + frame_end[b, k]):
                     slot = buf_t[i] - t0_us
@@ -1116,7 +1118,7 @@ def gather_frames(k0, k1, buf_t, buf_pix, buf_p, cap, frame_end, times, offsets,
             src = np.empty(total, np.int64)
             m = 0
             for b in range(nb):
-                base = b * cap
+                base = block_base[b]
                 s = base + (frame_end[b, k - 1] if k > 0 else 0)
                 for i in range(s, base + frame_end[b, k]):
                     keys[m] = (buf_t[i] - t0_us) * npix + buf_pix[i]

@@ -77,8 +77,9 @@ class EventSimulator:
         self._block_start = np.empty(nb, np.int64)
         self._block_frame = np.zeros(nb, np.int64)
         self._block_n = np.zeros(nb, np.int64)
-        self._cap = 0
-        self._grow(max(1024, int(edges[1] - edges[0])))
+        self._block_base = np.zeros(nb, np.int64)
+        self._block_cap = np.zeros(nb, np.int64)
+        self._grow(np.full(nb, max(1024, int(edges[1] - edges[0])), np.int64))
         self._phase = np.zeros(nb, np.uint8)
         self._s_x1 = np.empty(npix, np.float64)  # scratch of the vectorised passes
         self._s_lb = np.empty(npix, np.float64)
@@ -172,22 +173,28 @@ class EventSimulator:
         self._events = int(snap["events"])
 
     # ------------------------------------------------------------------ feeding
-    def _grow(self, cap: int) -> None:
-        """Set the per-block event capacity to ``cap``, keeping the events the blocks hold."""
-        cap = int(cap)
-        nb = len(self._block_lo)
+    def _grow(self, caps: np.ndarray) -> None:
+        """Give block b room for ``caps[b]`` events (one buffer, blocks in order), keeping the events they hold.
+
+        Capacities are per block: a block of busy texture needs many times the events of a block of sky, and
+        one capacity for all would hold every block at the busiest one's (~0.3 GB more on a busy paper scene).
+        """
+        caps = np.asarray(caps, np.int64)
+        base = np.zeros(len(caps), np.int64)
+        np.cumsum(caps[:-1], out=base[1:])
+        total = int(caps.sum())
+        buf_t = np.empty(total, np.int64)
+        buf_pix = np.empty(total, np.int32)
+        buf_p = np.empty(total, np.int8)
         old = getattr(self, "_buf_t", None)
-        buf_t = np.empty(cap * nb, np.int64)
-        buf_pix = np.empty(cap * nb, np.int32)
-        buf_p = np.empty(cap * nb, np.int8)
         if old is not None:
             for b, n in enumerate(self._block_n.tolist()):
                 if n:
-                    src, dst = slice(b * self._cap, b * self._cap + n), slice(b * cap, b * cap + n)
-                    buf_t[dst] = self._buf_t[src]
-                    buf_pix[dst] = self._buf_pix[src]
-                    buf_p[dst] = self._buf_p[src]
-        self._cap = cap
+                    o, d = int(self._block_base[b]), int(base[b])
+                    buf_t[d:d + n] = self._buf_t[o:o + n]
+                    buf_pix[d:d + n] = self._buf_pix[o:o + n]
+                    buf_p[d:d + n] = self._buf_p[o:o + n]
+        self._block_base, self._block_cap = base, caps
         self._buf_t, self._buf_pix, self._buf_p = buf_t, buf_pix, buf_p
 
     def _thread_count(self) -> int:
@@ -295,7 +302,8 @@ class EventSimulator:
                          pp.noise_rate, pp.p_on, pp.flags, s["i_prev"], s["x_prev"], s["lpf"], s["ref"],
                          s["t_ref"], s["drift"], s["refr_until"], s["noise_next"], s["noise_count"], s["ev_count"],
                          self._block_lo, self._block_hi, self._block_frame, self._block_start, self._phase,
-                         self._cap, self._buf_t, self._buf_pix, self._buf_p, self._block_n, frame_end,
+                         self._block_base, self._block_cap, self._buf_t, self._buf_pix, self._buf_p, self._block_n,
+                         frame_end,
                          self._s_x1, self._s_lb, self._s_ok, self._s_idx, self._s_dn, self._s_g, self._s_lw)
 
         todo = np.arange(nb, dtype=np.int64)
@@ -304,9 +312,12 @@ class EventSimulator:
             todo = np.flatnonzero(self._block_frame < m).astype(np.int64)
             if not len(todo):
                 break
-            self._grow(self._cap * 2)  # a block's buffer filled up: grow, resume the blocks that stopped
-        if int(self._block_n.max()) * 2 > self._cap:
-            self._grow(self._cap * 2)  # room for the next chunks without resuming
+            caps = self._block_cap.copy()
+            caps[todo] *= 2
+            self._grow(caps)  # their buffers filled up: grow them, resume the blocks that stopped
+        busy = self._block_n * 2 > self._block_cap
+        if busy.any():
+            self._grow(np.where(busy, self._block_cap * 2, self._block_cap))  # room for the next chunks
         per_frame = np.diff(frame_end, axis=1, prepend=0).sum(axis=0)
         offsets = np.zeros(m + 1, np.int64)
         np.cumsum(per_frame, out=offsets[1:])
@@ -314,7 +325,7 @@ class EventSimulator:
         npix = self.width * self.height
 
         def gather(ks: np.ndarray) -> None:
-            K.gather_frames(int(ks[0]), int(ks[-1]) + 1, self._buf_t, self._buf_pix, self._buf_p, self._cap,
+            K.gather_frames(int(ks[0]), int(ks[-1]) + 1, self._buf_t, self._buf_pix, self._buf_p, self._block_base,
                             frame_end, times, offsets, self.width, npix, out)
 
         _parallel(gather, np.arange(m, dtype=np.int64), threads if len(out) > 65536 else 1, contiguous=True)

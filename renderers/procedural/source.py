@@ -259,6 +259,7 @@ class ProceduralSource:
                                  progress=progress, lighting_scale=scale, lighting_spp=spp if scale == 1 else
                                  cfg.lighting_spp, denoise=bool(cfg.denoise), timings=self.last_timings)
         self.last_variant = used
+        _release_render_memory()
         lum = np.maximum(rgb_to_luminance(rgb), 0.0).astype(np.float32)
         sha = hashlib.sha256(_canonical({**ident, "render": {**render_cfg, "variant": used}}).encode()).hexdigest()
         y_white = float(np.percentile(lum, Y_WHITE_PERCENTILE))
@@ -269,3 +270,14 @@ class ProceduralSource:
                 "y_white_percentile": Y_WHITE_PERCENTILE, "params": world.params, "config": to_dict(cfg)}
         return Panorama(id=f"procedural-{world.family}-{world_hash[:8]}", luminance=lum, sha256=sha, rgb=rgb,
                         y_white=y_white, meta=meta)
+
+
+def _release_render_memory() -> None:
+    """Hand the memory of a finished render back to the system.
+
+    Dr.Jit keeps freed buffers in its own allocation cache for reuse: after a 2048-row world ~390 MB of
+    it stayed resident (measured RSS 920 -> 532 MB), held through the whole scan that follows.
+    """
+    import drjit as dr
+
+    dr.flush_malloc_cache()

@@ -136,11 +136,12 @@ def test_quiet_tests_hold_across_the_filter_settings(rng, fields):
 def test_buffer_overflow_resumes_exactly(rng):
     frames, t = moving_scene(rng, n=25)
     frames = frames ** 3
+    frames[:, 16:] = frames[:1, 16:]  # the bottom rows stay still: their blocks need little room
     whole = simulate(frames, t, BUSY, seed=5)
     sim = EventSimulator(32, 24, BUSY, seed=5)
-    sim._grow(8)  # tiny per-block buffers: nearly every frame overflows and resumes
+    sim._grow(np.full(len(sim._block_cap), 8))  # tiny per-block buffers: nearly every frame overflows and resumes
     small = np.concatenate([sim.feed(f, int(tk)) for f, tk in zip(frames, t)])
-    assert sim._cap > 8
+    assert (sim._block_cap > 8).any() and len(set(sim._block_cap.tolist())) > 1  # grown per block
     assert np.array_equal(small, whole)
 
 
