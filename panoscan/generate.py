@@ -70,6 +70,9 @@ class GenerateConfig:
         trajectory_rate_hz: sampling rate of the stored trajectory.
         white_level: the simulator input for the panorama's white: linear luminance is scaled by
             ``white_level / y_white`` before the simulator, whose sensor units put white at 1.0 (v2e's 255 DN).
+        full_panoramas: render every panorama in full. Otherwise a source that can (``procedural``) renders in
+            full only the rows the scan's views sample (plus a margin), bit-identical to a whole render there,
+            and the rest as a preview: ground truth outside the coverage mask, which no metric scores.
         chunk_frames: frames rendered per batch (memory is O(chunk_frames x sensor)).
         store_frames: also store the rendered frames (``/frames``) for debugging and E2VID training.
     """
@@ -93,6 +96,7 @@ class GenerateConfig:
     min_rate_hz: float = 100.0
     trajectory_rate_hz: float = 1000.0
     white_level: float = 1.0
+    full_panoramas: bool = False
     chunk_frames: int = 32
     store_frames: bool = False
 
@@ -147,7 +151,8 @@ def preset_config(name: str, **overrides: Any) -> GenerateConfig:
 #: passes in float64 like its walk (41 of 2.02 M events of a test clip moved). 3: the simulator's quiet
 #: pixels advance their filter in one step within ``filter_quiet_tolerance`` (a new field, so the hash moves
 #: anyway; the version says the algorithm changed with it). 4: render times bound each trajectory segment's
-#: image motion along its own rotation axis (``renderers.sampling.flow_speeds``), not the worst axis's.
+#: image motion along its own rotation axis (``renderers.sampling.flow_speeds``), not the worst axis's; the
+#: procedural source renders in full only the rows the scan sees (``full_panoramas`` off).
 CONTENT_VERSION = 4
 
 
@@ -290,6 +295,37 @@ def preflight(cfg: GenerateConfig) -> None:
         raise PanoScanError(f"scene source {cfg.source!r} has no panoramas")
 
 
+#: Added to each side of the band of heights a scan sees before it is handed to the source (a fraction of
+#: the height: 1 degree, 11 rows of a 2048-row panorama; the renderer's filter reaches ~2 rows).
+VISIBLE_MARGIN = 1.0 / 180.0
+
+
+def _visible_hint(source: Any, camera: Any, traj: Any) -> dict[str, Any]:
+    """``{"visible": (v0, v1)}`` for a source whose ``panorama`` takes the band of heights the scan sees."""
+    from panoscan.geometry import view_extent
+
+    try:
+        takes = "visible" in inspect.signature(source.panorama).parameters
+    except (TypeError, ValueError):
+        takes = False
+    if not takes:
+        return {}
+    v0, v1 = view_extent(camera, traj.q)
+    return {"visible": (max(0.0, v0 - VISIBLE_MARGIN), min(1.0, v1 + VISIBLE_MARGIN))}
+
+
+def _check_full_rows(pano: Any, mask: np.ndarray, height: int) -> None:
+    """Raise unless every covered ground-truth row lies in the rows the source rendered in full."""
+    full = (pano.meta or {}).get("full_rows")
+    rows = np.flatnonzero(mask.any(axis=1))
+    if full is None or not len(rows):
+        return
+    top, bottom = rows[0] * height / mask.shape[0], (rows[-1] + 1) * height / mask.shape[0]
+    if top < full[0] or bottom > full[1]:
+        raise PanoScanError(f"the scan covers panorama rows {top:.0f}..{bottom:.0f}, but the source rendered only "
+                            f"rows {full[0]}..{full[1]} in full (a bug: please report it)")
+
+
 def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str], *,
                max_frames: int | None = None) -> dict[str, Any]:
     """Generate scene ``index`` into ``out_dir/scenes/<id>.h5``; return its manifest record.
@@ -314,10 +350,14 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     camera = resolve_sensor(cfg.sensor)
     t0 = stages.add("setup", t0)
 
+    traj = sample_scan(cfg.scan, seeds["scan"], rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
+    t0 = stages.add("scan", t0)
+
     n_src = len(source)
-    key = (cfg.source, json.dumps(cfg.source_config, sort_keys=True), index, seeds["source"])
+    hint = {} if cfg.full_panoramas else _visible_hint(source, camera, traj)
+    key = (cfg.source, json.dumps(cfg.source_config, sort_keys=True), index, seeds["source"], tuple(hint.items()))
     if _CACHE.get("last_pano_key") != key:  # one slot: a dry run renders its panorama once
-        pano = source.panorama(index % n_src if n_src else index, seeds["source"])
+        pano = source.panorama(index % n_src if n_src else index, seeds["source"], **hint)
         _CACHE["last_pano"] = dataclasses.replace(pano, rgb=None)  # the scan uses luminance only (~100 MB less)
         del pano
         _CACHE["last_pano_key"] = key
@@ -328,7 +368,6 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     scaled = (lum * np.float32(cfg.white_level / float(pano.y_white))).astype(np.float32)
     t0 = stages.add("source", t0)
 
-    traj = sample_scan(cfg.scan, seeds["scan"], rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
     times = plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)
     if max_frames is not None:
         times = times[: int(max_frames)]
@@ -363,6 +402,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
         H = int(cfg.gt_height)
         luma = gt_luma(lum, H, 2 * H, y_white=float(pano.y_white))
         mask = coverage_mask(camera, traj.rotations(times), H, 2 * H)
+        _check_full_rows(pano, mask, lum.shape[0])
         writer.write_gt(luma, mask, y_white=float(pano.y_white))
         t0 = stages.add("gt", t0)
         writer.set_attrs(

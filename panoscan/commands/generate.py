@@ -59,6 +59,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "v2e's one pixel; 0.5 is ESIM's: twice the frames and the render cost for ~3x smaller "
                         "event-time errors: tests/perf/perf_sampling.py)")
     p.add_argument("--frames", action="store_true", help="also store the rendered frames in each scene file")
+    p.add_argument("--full-panoramas", action="store_true", dest="full_panoramas",
+                   help="render every panorama in full (by default the procedural source renders in full only the "
+                        "rows the scan sees, the rest as a preview outside the coverage mask)")
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
     p.add_argument("--scheduler", help="Dask scheduler address, or local:K for a LocalCluster of K workers")
     p.add_argument("--dry-run", action="store_true",
@@ -80,6 +83,8 @@ def _config(args: argparse.Namespace):  # noqa: ANN202 - returns GenerateConfig 
         over["threshold_diversity"] = args.threshold_diversity == "on"
     if args.frames:
         over["store_frames"] = True
+    if getattr(args, "full_panoramas", False):
+        over["full_panoramas"] = True
     base = preset_config(args.preset)
     if "source" in over and over["source"] != base.source:
         base = dataclasses.replace(base, source_config={})  # the preset's source options belong to its source

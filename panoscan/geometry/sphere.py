@@ -17,7 +17,7 @@ from panoscan.errors import PanoScanError
 from panoscan.geometry.camera import Camera
 from panoscan.geometry.rotations import interpolate_quats, matrix_to_quat, quat_angle, quat_to_matrix, slerp
 
-__all__ = ["dir_to_equirect", "equirect_to_dir", "equirect_grid_dirs", "coverage_mask", "event_map",
+__all__ = ["dir_to_equirect", "equirect_to_dir", "equirect_grid_dirs", "coverage_mask", "view_extent", "event_map",
            "events_to_directions", "select_rotations"]
 
 _CHUNK = 1 << 20
@@ -124,6 +124,31 @@ def _border_bearings(camera: Camera, n: int = 64) -> np.ndarray:
         [[w - 0.5, h - 0.5]],
     ])
     return camera.unproject(pts)
+
+
+def view_extent(camera: Camera, rotations: np.ndarray, *, max_step_rad: float = 1e-3) -> tuple[float, float]:
+    """The band of panorama heights some sensor pixel sees along a scan: ``(v0, v1)`` in [0, 1] (0 = top).
+
+    The image's extreme latitudes lie on its outer edge unless it holds a pole (then 0 or 1), so the edge
+    (:func:`_border_bearings`, 257 points) is mapped at poses ``max_step_rad`` apart in arc length. Between
+    those samples the true extent can be larger by about the sampling steps (~1e-3 of the height with the
+    defaults): callers add a margin.
+
+    Args:
+        camera: the camera.
+        rotations: [T, 3, 3] camera-to-world matrices (or [T, 4] quaternions) in scan order.
+        max_step_rad: largest rotation between the poses tested.
+    """
+    Rs = quat_to_matrix(select_rotations(rotations, float(max_step_rad)))
+    d = np.einsum("tij,nj->tni", Rs, _border_bearings(camera))
+    _, v = dir_to_equirect(d, 1, 2)
+    v0, v1 = float(v.min()), float(v.max())
+    poles = np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    for k in range(2):
+        _, seen = camera.project(np.einsum("j,tjk->tk", poles[k], Rs))  # world -> camera: d @ R
+        if seen.any():
+            v0, v1 = (0.0, v1) if k == 0 else (v0, 1.0)
+    return max(v0, 0.0), min(v1, 1.0)
 
 
 def coverage_mask(camera: Camera, rotations: np.ndarray, H: int, W: int, *, max_step_px: float = 0.5

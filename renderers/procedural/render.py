@@ -23,7 +23,7 @@ from renderers.procedural.geometry import Material, World
 from renderers.procedural.lighting import CHANNELS, SunSky, bake_sunsky, register_split_integrator
 from renderers.procedural.sensor import register_band_sampler, register_spherical_sensor
 
-__all__ = ["import_mitsuba", "build_scene", "render_world", "band_rows"]
+__all__ = ["import_mitsuba", "build_scene", "render_world", "band_rows", "full_rows"]
 
 
 
@@ -269,7 +269,7 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
                  variant: str = "llvm_ad_rgb", fallback: str = "scalar_rgb", max_samples_per_pass: int = 1 << 24,
                  progress: Any = None, lighting_scale: int = 1, lighting_spp: int | None = None,
                  denoise: bool = True, sky_height: int = 256, timings: dict | None = None,
-                 max_band_pixels: int = 1 << 21) -> tuple[np.ndarray, str]:
+                 max_band_pixels: int = 1 << 21, visible: tuple[int, int] | None = None) -> tuple[np.ndarray, str]:
     """Render a world into an ``H x 2H x 3`` float32 linear RGB panorama; returns (rgb, variant used).
 
     The light seen directly and the sun's direct light are rendered at ``height`` with ``spp`` samples;
@@ -295,6 +295,11 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
         timings: optional dict that receives the seconds of each stage.
         max_band_pixels: bound on the pixels of one band of the full-resolution render (memory: about
             100 bytes a pixel); the bands give bit-identical pixels (:func:`band_rows`).
+        visible: rows ``(r0, r1)`` that some view will sample (None: all). With the split light
+            (``lighting_scale > 1``) only the full-resolution bands that hold them are rendered, and those rows
+            come out bit-identical to a render of the whole panorama; the other rows show the light of the
+            low-resolution render (filtered like the rest, texture and sun at that resolution): a preview of
+            what no sensor pixel sees. Other settings render everything.
     """
     import time
 
@@ -308,6 +313,9 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
     if height % lighting_scale or (height // lighting_scale) < 2:
         raise PanoScanError(f"render_world: height {height} must be a multiple of lighting_scale "
                             f"{lighting_scale} with at least 2 rows left")
+    if visible is not None and not (0 <= int(visible[0]) < int(visible[1]) <= height):
+        raise PanoScanError(f"render_world: visible rows must be (r0, r1) with 0 <= r0 < r1 <= height = {height}, "
+                            f"got {visible}")
     t: dict = timings if timings is not None else {}
     t0 = time.perf_counter()
     mi, used = import_mitsuba(variant, fallback)
@@ -318,10 +326,11 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
     need_rest = max_depth >= 2
     halves = need_rest and denoise and lspp >= 2
     lo_h = height // lighting_scale
+    full, band = _view_plan(height, lighting_scale, max_depth, max_band_pixels, visible)
     n_lo = (2 if halves else 1) * len(_passes(lspp // 2 if halves else lspp, 2 * lo_h * lo_h, max_samples_per_pass))
-    rows = band_rows(height, max_band_pixels) if need_rest and lighting_scale > 1 else height
+    rows = band if need_rest and lighting_scale > 1 else height
     n_hi = len(_passes(spp, 2 * height * height, max_samples_per_pass)) if lighting_scale > 1 or not need_rest else 0
-    n_hi *= height // rows
+    n_hi *= (full[1] - full[0]) // rows
     total, done = n_lo * need_rest + n_hi, [0]
 
     def tick() -> None:
@@ -382,7 +391,16 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
     integ_hi = _integrator(mi, sky, rest=False, max_depth=max_depth)
     out = np.empty((height, 2 * height, 3), np.float32)
     t["render_full"] = 0.0
-    for r0 in range(0, height, rows):
+    if full != (0, height):  # the rows no view samples: the light at its own resolution (a preview)
+        t0 = time.perf_counter()
+        preview = _remodulate(irr.copy(), lo)
+        for r_a, r_b in ((0, full[0]), (full[1], height)):
+            if r_b > r_a:  # whole low-resolution rows (the bands are multiples of the scale)
+                block = preview[r_a // lighting_scale:r_b // lighting_scale]
+                out[r_a:r_b] = np.repeat(np.repeat(block, lighting_scale, axis=0), lighting_scale, axis=1)
+        del preview
+        t["denoise"] += time.perf_counter() - t0
+    for r0 in range(full[0], full[1], rows):
         t0 = time.perf_counter()
         sensor = scene.sensors()[0] if rows == height else mi.load_dict(_sensor(mi, height, (r0, rows)))
         hi = _split(_render(mi, scene, sensor, integ_hi, spp, seed, max_samples_per_pass, tick), rest=False)
@@ -395,6 +413,30 @@ def render_world(world: World, *, height: int, spp: int, max_depth: int, seed: i
         del hi, band
         t["denoise"] += time.perf_counter() - t0
     return _finish(out, copy=False), used
+
+
+def full_rows(height: int, lighting_scale: int, visible: tuple[int, int] | None, *, max_depth: int = 3,
+              max_band_pixels: int = 1 << 21) -> tuple[int, int] | None:
+    """The rows :func:`render_world` renders in full for ``visible`` rows with these settings (None: all)."""
+    full, _ = _view_plan(height, lighting_scale, max_depth, max_band_pixels, visible)
+    return None if full == (0, height) else full
+
+
+def _view_plan(height: int, scale: int, max_depth: int, max_band_pixels: int,
+               visible: tuple[int, int] | None) -> tuple[tuple[int, int], int]:
+    """(rows rendered at full resolution, rows per band of that render).
+
+    Without ``visible`` (or without a split light) every row in bands of :func:`band_rows`. With it, the
+    whole bands of about 1/16 of the height (a power of two, at least ``scale``) that hold the visible rows.
+    """
+    rows = band_rows(height, max_band_pixels)
+    if visible is None or max_depth < 2 or scale < 2:
+        return (0, height), rows
+    while rows > scale and rows * 16 > height:
+        rows //= 2
+    r0 = int(visible[0]) // rows * rows
+    r1 = min(height, -(-int(visible[1]) // rows) * rows)
+    return (r0, r1), rows
 
 
 def _demodulate(g: dict) -> np.ndarray:

@@ -84,6 +84,14 @@ class ProceduralConfig:
     one kernel compilation for all the bands: a new world builds ~4.9 s of kernels, ~9 s when each band
     compiled its own).
 
+    Rendering only what a scan sees (``panorama(..., visible=(v0, v1))``, what ``panoscan generate`` asks
+    unless ``--full-panoramas``): the full-resolution pass runs only in the bands of ``height / 16`` rows that
+    hold the band of heights the scan's views sample; those rows are bit-identical to a whole render, the
+    others show the filtered light of the ``lighting_height`` render (a preview, outside every coverage
+    mask). On paper world 0 (a yaw sweep at 8.8 degrees pitch: rows 512-1280 of 2048 in full) the world took
+    21.7 instead of 29.4 CPU-s (kernels cached; full-resolution pass 5.2 instead of 12.4 s); ``y_white``
+    within 0.25 % of the whole render's on worlds 0 and 1, the preview rows' mean within 0.1 %.
+
     Attributes:
         height: panorama rows H (width 2H). 2048 gives sensor views no blurrier than a 640 x 480 sensor
             with a 70 degree lens; 512 is a quick look.
@@ -237,10 +245,18 @@ class ProceduralSource:
         """The world (geometry, materials, parameters) of (index, seed) without rendering it."""
         return make_world(index, seed, self.config, family)
 
-    def panorama(self, index: int, seed: int, family: str | None = None, progress: Any = None) -> Panorama:
-        """Render the panorama of (index, seed); ``family`` forces a family (tests, inspection)."""
+    def panorama(self, index: int, seed: int, family: str | None = None, progress: Any = None,
+                 visible: tuple[float, float] | None = None) -> Panorama:
+        """Render the panorama of (index, seed); ``family`` forces a family (tests, inspection).
+
+        ``visible = (v0, v1)``: the band of heights (fractions of the panorama's height, 0 = top edge, 1 =
+        bottom) that some view will sample. Rows around it are rendered in full (bit-identical to a whole
+        render), the rest as a cheap preview (:func:`renderers.procedural.render.render_world`), and
+        ``meta["full_rows"]`` says which. ``y_white`` is still the percentile of the whole panorama (of a band
+        it would jump where the sun's disc fills more than its share of it), preview rows included.
+        """
         from renderers.color import rgb_to_luminance
-        from renderers.procedural.render import render_world
+        from renderers.procedural.render import full_rows, render_world
 
         cfg = self.config
         world = self.world(index, seed, family)
@@ -248,16 +264,26 @@ class ProceduralSource:
                  "params": world.params}
         world_hash = hashlib.sha256(_canonical(ident).encode()).hexdigest()
         scale = cfg.lighting_scale
+        rows = None
+        if visible is not None:
+            v0, v1 = (float(v) for v in visible)
+            if not (0.0 <= v0 < v1 <= 1.0):
+                raise PanoScanError(f"procedural: visible must be (v0, v1) with 0 <= v0 < v1 <= 1, got {visible}")
+            rows = (int(math.floor(v0 * cfg.height)), max(int(math.ceil(v1 * cfg.height)), 1))
+        full = full_rows(cfg.height, scale, rows, max_depth=cfg.max_depth)
         spp = cfg.spp if scale > 1 else max(cfg.spp, cfg.lighting_spp)
         render_cfg = {"renderer": RENDERER_VERSION, "height": cfg.height, "spp": spp,
                       "lighting_spp": cfg.lighting_spp, "lighting_scale": scale, "max_depth": cfg.max_depth,
                       "px_per_m": cfg.px_per_m, "denoise": bool(cfg.denoise)}
+        if full is not None:
+            render_cfg["full_rows"] = list(full)
         self.last_timings = {}
         rgb, used = render_world(world, height=cfg.height, spp=spp, max_depth=cfg.max_depth,
                                  seed=int(world.params["render_seed"]), variant=cfg.variant,
                                  fallback=cfg.fallback_variant, max_samples_per_pass=cfg.max_samples_per_pass,
                                  progress=progress, lighting_scale=scale, lighting_spp=spp if scale == 1 else
-                                 cfg.lighting_spp, denoise=bool(cfg.denoise), timings=self.last_timings)
+                                 cfg.lighting_spp, denoise=bool(cfg.denoise), timings=self.last_timings,
+                                 visible=rows)
         self.last_variant = used
         _release_render_memory()
         lum = np.maximum(rgb_to_luminance(rgb), 0.0).astype(np.float32)
@@ -267,6 +293,7 @@ class ProceduralSource:
             y_white = float(lum.max()) if lum.max() > 0 else 1.0
         meta = {"family": world.family, "index": int(index), "seed": int(seed), "generator": GENERATOR_VERSION,
                 "world_sha256": world_hash, "render": {**render_cfg, "variant": used},
+                "full_rows": None if full is None else list(full),
                 "y_white_percentile": Y_WHITE_PERCENTILE, "params": world.params, "config": to_dict(cfg)}
         return Panorama(id=f"procedural-{world.family}-{world_hash[:8]}", luminance=lum, sha256=sha, rgb=rgb,
                         y_white=y_white, meta=meta)

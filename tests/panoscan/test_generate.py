@@ -439,3 +439,46 @@ def test_config_hash_covers_the_defaults_of_the_parts(tiny_dataset, monkeypatch,
 def test_smaller_n_than_existing_is_refused(tiny_dataset, capsys):
     assert main(["generate", "--out", str(tiny_dataset), "--preset", "tiny", "--n", "2"]) == 1
     assert "beyond --n 2" in capsys.readouterr().err
+
+
+def test_sources_that_render_in_part_get_the_band_the_scan_sees():
+    import numpy as np
+
+    from panoscan.errors import PanoScanError
+    from panoscan.generate import VISIBLE_MARGIN, _check_full_rows, _visible_hint
+    from panoscan.geometry import Camera, view_extent
+    from panoscan.trajectories import sample_scan
+
+    class Partial:
+        def panorama(self, index, seed, visible=None):  # noqa: ARG002
+            return None
+
+    class Whole:
+        def panorama(self, index, seed):  # noqa: ARG002
+            return None
+
+    cam = Camera.preset("dvxplorer")
+    traj = sample_scan("yaw-sweep", np.random.default_rng(0), duration_s=2.0)
+    v0, v1 = view_extent(cam, traj.q)
+    hint = _visible_hint(Partial(), cam, traj)
+    assert hint == {"visible": (v0 - VISIBLE_MARGIN, v1 + VISIBLE_MARGIN)} and 0.0 < v0 < v1 < 1.0
+    assert _visible_hint(Whole(), cam, traj) == {}
+
+    class Pano:
+        meta = {"full_rows": [16, 48]}
+
+    mask = np.zeros((16, 32), np.uint8)
+    mask[5:11] = 1  # panorama rows 20..44 of 64: inside
+    _check_full_rows(Pano(), mask, 64)
+    mask[3] = 1  # row 12: outside
+    with pytest.raises(PanoScanError, match="rendered only rows 16..48"):
+        _check_full_rows(Pano(), mask, 64)
+
+
+def test_full_panoramas_flag_sets_the_config():
+    from panoscan.cli import build_parser
+    from panoscan.commands.generate import _config
+
+    args = build_parser().parse_args(["generate", "--out", "x", "--preset", "tiny", "--full-panoramas"])
+    assert _config(args).full_panoramas is True
+    assert _config(build_parser().parse_args(["generate", "--out", "x", "--preset", "tiny"])).full_panoramas is False

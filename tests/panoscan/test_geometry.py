@@ -224,6 +224,23 @@ def test_coverage_of_a_trajectory_matches_brute_force() -> None:
         coverage_mask(cam, np.zeros((3, 2)), H, W)
 
 
+def test_view_extent_bounds_the_covered_rows_tightly() -> None:
+    from panoscan.geometry import view_extent
+
+    cam = Camera.preset("dvxplorer")
+    t = np.linspace(0, 1, 2000)
+    for w in (np.stack([0.2 * np.sin(3 * t), 2.5 * t, 0.1 * t], -1), np.stack([-0.4 + 0 * t, 6.0 * t, 0 * t], -1)):
+        Rs = so3_exp(w)
+        v0, v1 = view_extent(cam, Rs)
+        rows = np.flatnonzero(_brute_coverage(cam, Rs[::10], 256, 512).any(axis=1))
+        assert v0 <= (rows[0] + 0.5) / 256 and (rows[-1] + 0.5) / 256 <= v1  # every covered row centre inside
+        assert rows[0] / 256 - v0 < 0.006 and v1 - (rows[-1] + 1) / 256 < 0.006  # and not much more
+    up = so3_exp(np.array([math.pi / 2, 0.0, 0.0]))[None]  # the optical axis +z turned to -y: the top pole
+    down = so3_exp(np.array([-math.pi / 2, 0.0, 0.0]))[None]
+    assert view_extent(cam, up)[0] == 0.0 and view_extent(cam, up)[1] < 0.3
+    assert view_extent(cam, down)[1] == 1.0 and view_extent(cam, down)[0] > 0.7
+
+
 def test_coverage_full_scan_covers_all_longitudes() -> None:
     cam = Camera.preset("dvxplorer")
     t = np.arange(36_001) * 1e-3

@@ -385,3 +385,40 @@ def test_band_sampler_draws_the_full_wavefront_streams() -> None:
     np.testing.assert_array_equal(draw(name, 8, offset=8), full[:, 8:])
     np.testing.assert_array_equal(draw(name, 8), full[:, :8])
     assert not np.array_equal(draw(name, 8, offset=4), full[:, 8:])
+
+
+def test_visible_rows_are_rendered_as_a_whole_render_and_the_rest_as_a_preview() -> None:
+    from renderers.procedural.render import full_rows, render_world
+
+    w = ProceduralSource(height=64, lighting_height=16).world(0, 3, family="street")
+    kw = {"height": 64, "spp": 2, "max_depth": 3, "seed": 7, "lighting_scale": 4, "lighting_spp": 4}
+    whole, _ = render_world(w, **kw)
+    ticks: list = []
+    part, _ = render_world(w, visible=(30, 33), progress=lambda d, n: ticks.append((d, n)), **kw)
+    r0, r1 = full_rows(64, 4, (30, 33))
+    assert r0 <= 30 and 33 <= r1 and r1 - r0 <= 16
+    assert np.array_equal(part[r0:r1], whole[r0:r1])
+    outside = np.concatenate([part[:r0], part[r1:]])
+    assert not np.array_equal(outside, np.concatenate([whole[:r0], whole[r1:]]))
+    # the preview is the low-resolution light: constant in 4 x 4 blocks, about as bright as the render
+    blocks = outside.reshape(outside.shape[0] // 4, 4, 32, 4, 3)
+    assert np.array_equal(blocks, np.broadcast_to(blocks[:, :1, :, :1], blocks.shape))
+    assert 0.5 < outside.mean() / np.concatenate([whole[:r0], whole[r1:]]).mean() < 2.0
+    assert ticks[-1][0] == ticks[-1][1] and len(ticks) == ticks[-1][1]  # progress counts the bands rendered
+    assert full_rows(64, 4, None) is None and full_rows(64, 1, (30, 33)) is None  # no split light: all rows
+    assert full_rows(64, 4, (0, 64)) is None  # everything visible: a whole render
+    with pytest.raises(PanoScanError, match="visible rows"):
+        render_world(w, visible=(40, 30), **kw)
+
+
+def test_panorama_with_visible_band_records_its_full_rows() -> None:
+    src = ProceduralSource(height=64, lighting_height=16)
+    whole = src.panorama(0, 3, family="street")
+    part = src.panorama(0, 3, family="street", visible=(0.45, 0.55))
+    r0, r1 = part.meta["full_rows"]
+    assert whole.meta["full_rows"] is None and r0 <= 0.45 * 64 and r1 >= 0.55 * 64
+    assert part.id == whole.id and part.sha256 != whole.sha256
+    assert np.array_equal(part.luminance[r0:r1], whole.luminance[r0:r1])
+    assert part.y_white == pytest.approx(float(np.percentile(part.luminance, 99.5)))  # of the whole, preview too
+    with pytest.raises(PanoScanError, match="visible"):
+        src.panorama(0, 3, family="street", visible=(0.6, 0.5))
