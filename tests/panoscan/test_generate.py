@@ -284,7 +284,7 @@ def _wait_for_scenes(out: Path, k: int, proc: subprocess.Popen, timeout: float =
 
 def test_ctrl_c_keeps_completed_scenes_and_leaves_no_partial(tmp_path):
     out = tmp_path / "ds"
-    proc = _start(out, "--n", "8")
+    proc = _start(out, "--n", "24")  # enough scenes that the signal lands mid-run (tiny scenes take ~0.1 s)
     _wait_for_scenes(out, 2, proc)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -294,8 +294,8 @@ def test_ctrl_c_keeps_completed_scenes_and_leaves_no_partial(tmp_path):
     assert all(f.endswith(".h5") for f in files), files  # no partial file left behind
     complete = sorted(s for s, r in manifest["scenes"].items() if r["status"] == "complete")
     assert [f"{s}.h5" for s in complete] == files  # every file on disk is in the manifest, and only those
-    assert 2 <= len(files) < 8
-    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "8", "--quiet"]) == 0
+    assert 2 <= len(files) < 24
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "24", "--quiet"]) == 0
 
 
 def test_killed_worker_is_recorded_and_the_rerun_completes(tmp_path):
