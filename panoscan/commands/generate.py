@@ -252,10 +252,13 @@ def _kernel_note(kernels: dict) -> list[str]:
     """What the calibration's panorama paid in Dr.Jit kernel builds, which every new world pays."""
     if not kernels or not (kernels["compiled"] or kernels["from_disk_cache"]):
         return []
-    if kernels["from_disk_cache"] and kernels["compile_seconds"] < 1.0:
-        return [f"the panorama's {kernels['from_disk_cache']} Dr.Jit kernels came from the disk cache "
-                "(~/.drjit): each new world compiles its own, which this estimate leaves out "
-                "(tests/perf/perf_generate.py measures it)"]
+    cached, built = kernels["from_disk_cache"], kernels["compiled"]
+    if cached:
+        part = (f"{cached} of the panorama's {cached + built} Dr.Jit kernels came" if built else
+                f"the panorama's {cached} Dr.Jit kernels came")
+        extra = f" (the {built} built here, {kernels['compile_seconds']:.1f} s, are in it)" if built else ""
+        return [f"{part} from the disk cache (~/.drjit): each new world compiles its own, which this estimate "
+                f"leaves out{extra} (tests/perf/perf_generate.py measures it)"]
     return [f"includes {kernels['compile_seconds']:.1f} s of Dr.Jit kernel builds ({kernels['compiled']} kernels), "
             "as each new world pays"]
 

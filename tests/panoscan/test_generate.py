@@ -368,6 +368,9 @@ def test_kernel_note_names_what_the_estimate_holds():
     assert _kernel_note({}) == [] and _kernel_note({"compiled": 0, "from_disk_cache": 0, "compile_seconds": 0.0}) == []
     cached = _kernel_note({"compiled": 2, "from_disk_cache": 30, "compile_seconds": 0.01})
     assert len(cached) == 1 and "leaves out" in cached[0]
+    mixed = _kernel_note({"compiled": 1, "from_disk_cache": 38, "compile_seconds": 1.8})  # a new band size only
+    assert len(mixed) == 1 and "38 of the panorama's 39" in mixed[0] and "leaves out" in mixed[0]
+    assert "1.8 s" in mixed[0] and "includes" not in mixed[0]
     built = _kernel_note({"compiled": 35, "from_disk_cache": 0, "compile_seconds": 5.25})
     assert len(built) == 1 and "includes 5.2 s" in built[0] and "35 kernels" in built[0]
 
