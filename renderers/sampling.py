@@ -15,9 +15,11 @@ sensor edge to edge, raised by 2 % for what lies between the grid points (the mo
 smoothly over the sensor). The segments' directions differ (wobble, pitch moves), so F is evaluated for
 each; most grid points are skipped by a bound that cannot change the maximum (:func:`flow_speeds`). The
 planner used to bound every segment by ``G |r|`` (:func:`max_flow_gain`: the worst pixel for the worst
-axis at once, roll included): measured on the paper's scans on dvxplorer, F plans 8-12 % fewer frames
-for a plain yaw sweep and 15-40 % fewer for sweeps with gimbal wobble or pitch moves, each frame still
-moving no pixel more than ``max_px``.
+axis at once, roll included) and split every interval that rounding to whole microseconds pushed a hair
+over budget (about half of them at some speeds): measured on the paper's scans on dvxplorer (three draws
+each), F and the rounding-aware placement plan 8-38 % fewer frames for 360-degree yaw sweeps at 20 deg/s,
+12-24 % for yaw-pitch rows and 11-36 % for handheld scans, each frame still moving no pixel more than
+``max_px``.
 """
 
 from __future__ import annotations
