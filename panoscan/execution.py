@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
+import threading
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -103,6 +105,43 @@ def threads_limited(n: int) -> Iterator[None]:
         cv2.setNumThreads(before[1])
 
 
+_interrupted = [False]
+
+
+def _on_sigint(signum: int, frame: Any) -> None:  # noqa: ARG001 - the signal module's handler signature
+    _interrupted[0] = True
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """Make Ctrl-C stop the work inside even when its first KeyboardInterrupt is lost.
+
+    Python raises KeyboardInterrupt wherever the main thread is at that moment; inside a weakref callback or
+    a ``__del__`` (the garbage collector runs them between scenes) it is printed as "Exception ignored" and
+    the run went on to finish every scene (seen in the test suite). Here the handler also records the
+    signal, and :func:`check_interrupt` at each chunk and each scene raises it again. A process that
+    ignores SIGINT (``nohup``) keeps ignoring it; off the main thread this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) in (
+            signal.SIG_IGN, None):
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, _on_sigint)
+    _interrupted[0] = False
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        _interrupted[0] = False
+
+
+def check_interrupt() -> None:
+    """Raise KeyboardInterrupt if Ctrl-C came inside :func:`interruptible` (its first raise may be lost)."""
+    if _interrupted[0]:
+        raise KeyboardInterrupt
+
+
 def _init_worker(n_threads: int) -> None:
     limit_threads(n_threads)
 
@@ -118,6 +157,7 @@ def run_tasks(fn: Callable[[Any], Any], items: Iterable[Any], executor: Executor
         yield from _run_dask(fn, items, executor.scheduler)
     elif executor.workers <= 1:
         for item in items:
+            check_interrupt()
             yield item, fn(item)
     else:
         yield from _run_pool(fn, items, int(executor.workers))
@@ -139,6 +179,7 @@ def _run_pool(fn: Callable[[Any], Any], items: list[Any], workers: int) -> Itera
                 item = queue.pop(0)
                 pending[pool.submit(fn, item)] = item
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            check_interrupt()
             for fut in done:
                 item = pending.pop(fut)
                 try:
@@ -179,6 +220,7 @@ def _run_dask(fn: Callable[[Any], Any], items: list[Any], scheduler: str) -> Ite
         client.run(_init_worker, n_threads)
         futures = {client.submit(fn, item, pure=False): item for item in items}
         for fut in as_completed(futures):
+            check_interrupt()
             item = futures[fut]
             try:
                 yield item, fut.result()

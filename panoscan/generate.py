@@ -333,6 +333,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     ``max_frames`` stops after that many frames (used by ``--dry-run`` to calibrate); such a scene is
     not a dataset scene. Memory is bounded by one chunk of frames and one panorama, whatever the scan length.
     """
+    from panoscan.execution import check_interrupt
     from panoscan.format import SceneWriter, file_sha256
     from panoscan.geometry import coverage_mask
     from panoscan.trajectories import sample_scan
@@ -384,6 +385,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     with SceneWriter(final, width=camera.width, height=camera.height) as writer:
         writer.write_calibration(camera)
         for start in range(0, len(times), int(cfg.chunk_frames)):
+            check_interrupt()
             t_chunk = times[start:start + int(cfg.chunk_frames)]
             fill = {} if buf is None else {"out": buf[:len(t_chunk)]}
             frames = renderer.render(scaled, camera, traj.rotations(t_chunk), **fill)
@@ -513,7 +515,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
     Complete scenes with valid checksums are kept; partial files are removed and redone; a scene that
     fails is recorded in the manifest with its error, and the others go on.
     """
-    from panoscan.execution import Executor, WorkerDied, run_tasks
+    from panoscan.execution import Executor, WorkerDied, interruptible, run_tasks
 
     executor = executor or Executor()
     out = Path(out_dir)
@@ -581,26 +583,27 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
     n_events = 0
     payloads = [(to_dict(cfg), i, str(out)) for i in todo]
     try:
-        for payload, rec in run_tasks(_task, payloads, executor):
-            index = payload[1]
-            if isinstance(rec, WorkerDied):
-                rec = {"scene_id": scene_id(index), "index": index, "split": scene_split(cfg, index),
-                       "status": "failed", "error": str(rec)}
-            records[rec["scene_id"]] = rec
-            if rec["status"] == "complete":
-                done.append(rec["scene_id"])
-                n_events += int(rec.get("events", 0))
-            else:
-                failed[rec["scene_id"]] = rec["error"]
-            if on_record is not None:
-                on_record(rec)
-            if bar is not None:
-                el = max(time.perf_counter() - started, 1e-9)
-                bar.set_postfix_str(f"{n_events / el / 1e6:.2f} Mev/s, {len(failed)} failed", refresh=False)
-                bar.update(1)
-            if time.monotonic() - last_write > 2.0:
-                _write_json_atomic(out / "manifest.json", snapshot())
-                last_write = time.monotonic()
+        with interruptible():  # Ctrl-C stops at the next chunk even if its first raise is lost
+            for payload, rec in run_tasks(_task, payloads, executor):
+                index = payload[1]
+                if isinstance(rec, WorkerDied):
+                    rec = {"scene_id": scene_id(index), "index": index, "split": scene_split(cfg, index),
+                           "status": "failed", "error": str(rec)}
+                records[rec["scene_id"]] = rec
+                if rec["status"] == "complete":
+                    done.append(rec["scene_id"])
+                    n_events += int(rec.get("events", 0))
+                else:
+                    failed[rec["scene_id"]] = rec["error"]
+                if on_record is not None:
+                    on_record(rec)
+                if bar is not None:
+                    el = max(time.perf_counter() - started, 1e-9)
+                    bar.set_postfix_str(f"{n_events / el / 1e6:.2f} Mev/s, {len(failed)} failed", refresh=False)
+                    bar.update(1)
+                if time.monotonic() - last_write > 2.0:
+                    _write_json_atomic(out / "manifest.json", snapshot())
+                    last_write = time.monotonic()
     finally:
         if bar is not None:
             bar.close()

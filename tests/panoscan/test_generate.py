@@ -270,10 +270,17 @@ def _children(pid: int) -> list[int]:
     return kids
 
 
+def _default_sigint() -> None:
+    # a child inherits an ignored SIGINT, and Python then leaves it ignored: by the time these tests run in
+    # the whole suite this process ignores it (measured: getsignal gave SIG_IGN), so the child gets the
+    # default, as under a terminal's Ctrl-C
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(out: Path, *extra: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "panoscan", "generate", "--out", str(out), "--preset", "tiny", "--quiet", *extra]
     return subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
 
 
 def _wait_for_scenes(out: Path, k: int, proc: subprocess.Popen, timeout: float = 120) -> None:
@@ -485,3 +492,24 @@ def test_full_panoramas_flag_sets_the_config():
     args = build_parser().parse_args(["generate", "--out", "x", "--preset", "tiny", "--full-panoramas"])
     assert _config(args).full_panoramas is True
     assert _config(build_parser().parse_args(["generate", "--out", "x", "--preset", "tiny"])).full_panoramas is False
+
+
+def test_a_lost_keyboard_interrupt_is_raised_again():
+    from panoscan.execution import check_interrupt, interruptible
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with interruptible():
+            try:  # as in a weakref callback, where Python prints "Exception ignored" and goes on
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.5)
+            except KeyboardInterrupt:
+                pass
+            with pytest.raises(KeyboardInterrupt):
+                check_interrupt()
+        check_interrupt()  # outside: nothing pending
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with interruptible():  # an ignored SIGINT stays ignored
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
