@@ -42,7 +42,9 @@ class SceneSource(Protocol):
     """A source of panoramas (registry group ``panoscan.scenes``).
 
     ``panorama(index, seed)`` must be deterministic: the same (index, seed) gives the same panorama in any
-    process. ``len(source)`` is the number of distinct panoramas, or None when unbounded (procedural).
+    process. A source may also take ``visible=(v0, v1)``, the band of heights (fractions, 0 = top) that the
+    scan's views sample: ``panoscan generate`` passes it to sources whose ``panorama`` has that keyword, so
+    an expensive source can render the rest cheaply (and say so in ``meta["full_rows"]``). ``len(source)`` is the number of distinct panoramas, or None when unbounded (procedural).
     """
 
     name: str
