@@ -271,12 +271,17 @@ def _renderer(cfg: GenerateConfig) -> Any:
                    lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
 
 
-def _fills(renderer: Any) -> bool:
-    """Whether ``renderer.render`` takes an ``out`` array to fill (an optional part of the renderer API)."""
+def _takes(fn: Any, name: str) -> bool:
+    """Whether ``fn`` has a parameter ``name`` (optional parts of the plugin APIs)."""
     try:
-        return "out" in inspect.signature(renderer.render).parameters
+        return name in inspect.signature(fn).parameters
     except (TypeError, ValueError):
         return False
+
+
+def _fills(renderer: Any) -> bool:
+    """Whether ``renderer.render`` takes an ``out`` array to fill (an optional part of the renderer API)."""
+    return _takes(renderer.render, "out")
 
 
 def preflight(cfg: GenerateConfig) -> None:
@@ -304,11 +309,7 @@ def _visible_hint(source: Any, camera: Any, traj: Any) -> dict[str, Any]:
     """``{"visible": (v0, v1)}`` for a source whose ``panorama`` takes the band of heights the scan sees."""
     from panoscan.geometry import view_extent
 
-    try:
-        takes = "visible" in inspect.signature(source.panorama).parameters
-    except (TypeError, ValueError):
-        takes = False
-    if not takes:
+    if not _takes(source.panorama, "visible"):
         return {}
     v0, v1 = view_extent(camera, traj.q)
     return {"visible": (max(0.0, v0 - VISIBLE_MARGIN), min(1.0, v1 + VISIBLE_MARGIN))}

@@ -25,6 +25,7 @@ each), F and the rounding-aware placement plan 8-38 % fewer frames for 360-degre
 from __future__ import annotations
 
 import functools
+import json
 import math
 import warnings
 from typing import Any, NamedTuple
@@ -74,18 +75,15 @@ def _flow_jacobians(camera: Any, grid: int) -> tuple[np.ndarray, tuple[int, int]
 
 def _gains(camera: Any, grid: int) -> _Gains:
     """The flow matrices ``B = M^T M`` of a camera on its grid (cached by the camera's content)."""
-    K = np.asarray(camera.K, dtype=np.float64)
-    return _gains_of((int(camera.width), int(camera.height), K.tobytes(), str(camera.distortion),
-                      tuple(float(c) for c in camera.dist_coeffs)), grid)
+    return _gains_of(json.dumps(camera.to_dict(), sort_keys=True), grid)
 
 
 @functools.lru_cache(maxsize=8)
-def _gains_of(key: tuple, grid: int) -> _Gains:
-    """:func:`_gains` of the camera ``key`` describes (a camera's content, so equal cameras share it)."""
+def _gains_of(camera_json: str, grid: int) -> _Gains:
+    """:func:`_gains` of the camera ``camera_json`` describes (its content, so equal cameras share it)."""
     from panoscan.geometry import Camera
 
-    width, height, K, distortion, coeffs = key
-    camera = Camera(width, height, np.frombuffer(K).reshape(3, 3), distortion, coeffs)
+    camera = Camera.from_dict(json.loads(camera_json))
     M, shape = _flow_jacobians(camera, grid)
     B = np.einsum("nik,nil->nkl", M, M)  # |M r|^2 = r^T B r
     gain = float(np.sqrt(max(float(np.linalg.eigvalsh(B)[:, -1].max()), 0.0)))
@@ -207,30 +205,29 @@ def plan_render_times(trajectory: Any, camera: Any, *, max_px: float = 0.5,
     # that pushes one over a frame's budget (about half of them, when the rate is not a whole number of
     # microseconds per frame), plan again at a rate raised by that much rather than split them in two.
     raised = np.minimum(rate * (1.0 + rate * 1e-6), max_rate_hz)
+    t_s = (t_us - t_us[0]).astype(np.float64) * 1e-6
     for plan_rate in (rate, raised):
-        times = _place(t_us, np.concatenate([[0.0], np.cumsum(plan_rate * dt_s)]))
-        bad = _over_budget(t_us, times, budget)
+        times = _place(t_us, t_s, np.concatenate([[0.0], np.cumsum(plan_rate * dt_s)]))
+        bad = _over_budget(t_us, t_s, times, budget)
         if not len(bad):
             return times
     for _ in range(16):  # should rounding still push an interval over: split it
         times = np.unique(np.concatenate([times, (times[bad] + times[bad + 1]) // 2]))
-        bad = _over_budget(t_us, times, budget)
+        bad = _over_budget(t_us, t_s, times, budget)
         if not len(bad):
             break
     return times.astype(np.int64)
 
 
-def _place(t_us: np.ndarray, plan: np.ndarray) -> np.ndarray:
-    """Whole-microsecond times one unit of ``plan`` (cumulative frames at the samples) apart, ends included."""
-    t_s = (t_us - t_us[0]).astype(np.float64) * 1e-6
+def _place(t_us: np.ndarray, t_s: np.ndarray, plan: np.ndarray) -> np.ndarray:
+    """Whole-microsecond times one unit of ``plan`` (cumulative frames at the samples ``t_s``) apart, ends included."""
     n = max(1, math.ceil(plan[-1] - 1e-9))
     times = np.rint(np.interp(np.linspace(0.0, plan[-1], n + 1), plan, t_s) * 1e6).astype(np.int64) + t_us[0]
     return np.unique(np.concatenate([times, [t_us[0], t_us[-1]]]))
 
 
-def _over_budget(t_us: np.ndarray, times: np.ndarray, budget: np.ndarray) -> np.ndarray:
+def _over_budget(t_us: np.ndarray, t_s: np.ndarray, times: np.ndarray, budget: np.ndarray) -> np.ndarray:
     """Indices of the intervals (longer than 1 us) that use more than one frame of ``budget``."""
-    t_s = (t_us - t_us[0]).astype(np.float64) * 1e-6
     used = np.interp((times - t_us[0]).astype(np.float64) * 1e-6, t_s, budget)
     bad = np.nonzero(np.diff(used) > 1.0 + 1e-9)[0]
     return bad[times[bad + 1] - times[bad] > 1]

@@ -167,6 +167,19 @@ def _exp_reduce(a):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _exp_tail8(p, r):
+    """The last eight Horner steps of ``e^r``'s Taylor series (1/7! .. 1), continuing from ``p``."""
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    p = p * r + 1.0
+    return p * r + 1.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _exp_neg(a):
     """``e^-a`` for ``a > -708`` (relative error < 3e-16; e^-708 beyond a = 708); branch-free, vectorisable.
 
@@ -178,15 +191,7 @@ def _exp_neg(a):
     p = p * r + 1.0 / 3628800.0
     p = p * r + 1.0 / 362880.0
     p = p * r + 1.0 / 40320.0
-    p = p * r + 1.0 / 5040.0
-    p = p * r + 1.0 / 720.0
-    p = p * r + 1.0 / 120.0
-    p = p * r + 1.0 / 24.0
-    p = p * r + 1.0 / 6.0
-    p = p * r + 0.5
-    p = p * r + 1.0
-    p = p * r + 1.0
-    return p * scale
+    return _exp_tail8(p, r) * scale
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -196,16 +201,7 @@ def _exp_neg8(a):
     Enough for a signal stored in float32 (6e-8) and cheaper in the pass that evaluates it for every pixel.
     """
     r, scale = _exp_reduce(a)
-    p = 1.0 / 40320.0
-    p = p * r + 1.0 / 5040.0
-    p = p * r + 1.0 / 720.0
-    p = p * r + 1.0 / 120.0
-    p = p * r + 1.0 / 24.0
-    p = p * r + 1.0 / 6.0
-    p = p * r + 0.5
-    p = p * r + 1.0
-    p = p * r + 1.0
-    return p * scale
+    return _exp_tail8(1.0 / 40320.0, r) * scale
 
 
 _SQRT2_BITS = np.int64(0x3FF6A09E667F3BCD)

@@ -77,8 +77,6 @@ class EventSimulator:
         self._block_start = np.empty(nb, np.int64)
         self._block_frame = np.zeros(nb, np.int64)
         self._block_n = np.zeros(nb, np.int64)
-        self._block_base = np.zeros(nb, np.int64)
-        self._block_cap = np.zeros(nb, np.int64)
         self._grow(np.full(nb, max(1024, int(edges[1] - edges[0])), np.int64))
         self._phase = np.zeros(nb, np.uint8)
         self._s_x1 = np.empty(npix, np.float64)  # scratch of the vectorised passes
