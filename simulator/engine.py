@@ -171,21 +171,24 @@ class EventSimulator:
         self._events = int(snap["events"])
 
     # ------------------------------------------------------------------ feeding
-    def _grow(self, caps: np.ndarray) -> None:
+    def _grow(self, caps: np.ndarray, keep: bool = True) -> None:
         """Give block b room for ``caps[b]`` events (one buffer, blocks in order), keeping the events they hold.
 
         Capacities are per block: a block of busy texture needs many times the events of a block of sky, and
         one capacity for all would hold every block at the busiest one's (~0.3 GB more on a busy paper scene).
+        ``keep=False``: the events were already gathered, nothing is copied.
         """
         caps = np.asarray(caps, np.int64)
         base = np.zeros(len(caps), np.int64)
         np.cumsum(caps[:-1], out=base[1:])
         total = int(caps.sum())
+        if not keep:  # free the old buffers first (peak memory: the new ones alone)
+            self._buf_t = self._buf_pix = self._buf_p = None
         buf_t = np.empty(total, np.int64)
         buf_pix = np.empty(total, np.int32)
         buf_p = np.empty(total, np.int8)
         old = getattr(self, "_buf_t", None)
-        if old is not None:
+        if keep and old is not None:
             for b, n in enumerate(self._block_n.tolist()):
                 if n:
                     o, d = int(self._block_base[b]), int(base[b])
@@ -313,9 +316,6 @@ class EventSimulator:
             caps = self._block_cap.copy()
             caps[todo] *= 2
             self._grow(caps)  # their buffers filled up: grow them, resume the blocks that stopped
-        busy = self._block_n * 2 > self._block_cap
-        if busy.any():
-            self._grow(np.where(busy, self._block_cap * 2, self._block_cap))  # room for the next chunks
         per_frame = np.diff(frame_end, axis=1, prepend=0).sum(axis=0)
         offsets = np.zeros(m + 1, np.int64)
         np.cumsum(per_frame, out=offsets[1:])
@@ -327,6 +327,9 @@ class EventSimulator:
                             frame_end, times, offsets, self.width, npix, out)
 
         _parallel(gather, np.arange(m, dtype=np.int64), threads if len(out) > 65536 else 1, contiguous=True)
+        busy = self._block_n * 2 > self._block_cap
+        if busy.any():  # room for the next chunks; the events are gathered, nothing to copy
+            self._grow(np.where(busy, self._block_cap * 2, self._block_cap), keep=False)
         return out
 
 
