@@ -145,16 +145,25 @@ def _profile(recs: list[dict]) -> dict:
 
 
 def _profile_table(recs: list[dict]) -> str:
+    """The stages' mean seconds a scene, their share, and per rendered frame and per event.
+
+    The last two say how a stage scales: render and the simulator's per-pixel work with the frames (what
+    ``--max-px`` sets), the simulator's walk and the writer with the events.
+    """
     prof = _profile(recs)
     total = sum(prof.values()) or 1.0
-    rows = [[k, f"{v:.3f}", f"{100 * v / total:.1f} %"] for k, v in sorted(prof.items(), key=lambda kv: -kv[1])]
-    rows.append(["total", f"{total:.3f}", "100 %"])
     ev = sum(r.get("events", 0) for r in recs) / max(len(recs), 1)
     fr = sum(r.get("frames", 0) for r in recs) / max(len(recs), 1)
     by = sum(r.get("bytes", 0) for r in recs) / max(len(recs), 1)
+
+    def row(name: str, v: float, share: str) -> list[str]:
+        return [name, f"{v:.3f}", share, f"{1e3 * v / fr:.3f}" if fr else "-", f"{1e9 * v / ev:.1f}" if ev else "-"]
+
+    rows = [row(k, v, f"{100 * v / total:.1f} %") for k, v in sorted(prof.items(), key=lambda kv: -kv[1])]
+    rows.append(row("total", total, "100 %"))
     head = (f"per-stage cost, mean over {len(recs)} scene(s): {fr:.0f} frames, {ev / 1e6:.2f} M events, "
             f"{by / 1e6:.1f} MB ({by / max(ev, 1):.2f} B/event)")
-    return head + "\n" + table(rows, ["stage", "seconds/scene", "share"])
+    return head + "\n" + table(rows, ["stage", "seconds/scene", "share", "ms/frame", "ns/event"])
 
 
 @contextlib.contextmanager

@@ -401,6 +401,18 @@ def test_profile_prints_stage_table(tmp_path, capsys):
     for stage in ("render", "simulate", "write", "gt", "source"):
         assert stage in text
     assert "per-stage cost" in text
+    # per frame and per event: the mean seconds over the mean frames / events of the scenes
+    recs = [r for r in json.loads((tmp_path / "ds" / "manifest.json").read_text())["scenes"].values()
+            if r.get("status") == "complete"]
+    assert len(recs) == 2
+    frames = sum(r["frames"] for r in recs) / 2
+    events = sum(r["events"] for r in recs) / 2
+    render = sum(r["timings"]["render"] for r in recs) / 2
+    write = sum(r["timings"]["write"] for r in recs) / 2
+    rows = {line.split()[0]: line.split() for line in text.splitlines() if line.split()}
+    assert rows["stage"][-2:] == ["ms/frame", "ns/event"]
+    assert float(rows["render"][-2]) == pytest.approx(1e3 * render / frames, abs=1e-3)
+    assert float(rows["write"][-1]) == pytest.approx(1e9 * write / events, abs=0.1)
 
 
 def test_validate_catches_split_problems(tiny_dataset, tmp_path, capsys):
