@@ -91,7 +91,8 @@ def main() -> None:
               f"({r['bytes'] / max(r['events'], 1):.2f} B/event), scan {r['duration_us'] / 1e6:.1f} s")
         total = sum(r["timings"].values())
         for k, v in sorted(r["timings"].items(), key=lambda kv: -kv[1]):
-            print(f"  {k:10s} {v:8.2f} s  {100 * v / total:5.1f} %")
+            print(f"  {k:10s} {v:8.2f} s  {100 * v / total:5.1f} %  {1e3 * v / max(r['frames'], 1):7.3f} ms/frame"
+                  f"  {1e9 * v / max(r['events'], 1):7.1f} ns/event")
         print(f"  wall {r['wall_s']:.1f} s, cpu {r['cpu_s']:.1f} s (one thread), peak RSS {r['peak_rss_mib']:.0f} MiB")
         print(f"  {projection(r['wall_s'])}")
     if len(a.scenes) > 1:
