@@ -327,6 +327,28 @@ def _check_full_rows(pano: Any, mask: np.ndarray, height: int) -> None:
                             f"rows {full[0]}..{full[1]} in full (a bug: please report it)")
 
 
+def _scene_panorama(cfg: GenerateConfig, source: Any, camera: Any, traj: Any, index: int, seed: Any
+                    ) -> tuple[Any, np.ndarray, np.ndarray]:
+    """Scene ``index``'s panorama (rendered where ``traj`` looks), its luminance, and that scaled to ``white_level``.
+
+    One cache slot: a dry run renders its panorama once. The panorama is kept without its RGB (the scan
+    uses luminance only, ~100 MB less).
+    """
+    n_src = len(source)
+    hint = {} if cfg.full_panoramas else _visible_hint(source, camera, traj)
+    key = (cfg.source, json.dumps(cfg.source_config, sort_keys=True), index, seed, tuple(hint.items()))
+    if _CACHE.get("last_pano_key") != key:
+        pano = source.panorama(index % n_src if n_src else index, seed, **hint)
+        _CACHE["last_pano"] = dataclasses.replace(pano, rgb=None)
+        del pano
+        _CACHE["last_pano_key"] = key
+    pano = _CACHE["last_pano"]
+    lum = np.asarray(pano.luminance, dtype=np.float32)
+    if lum.ndim != 2 or lum.shape[1] != 2 * lum.shape[0]:
+        raise PanoScanError(f"scene source {cfg.source!r} returned a panorama of shape {lum.shape}, not H x 2H")
+    return pano, lum, (lum * np.float32(cfg.white_level / float(pano.y_white))).astype(np.float32)
+
+
 def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str], *,
                max_frames: int | None = None) -> dict[str, Any]:
     """Generate scene ``index`` into ``out_dir/scenes/<id>.h5``; return its manifest record.
@@ -355,19 +377,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     traj = sample_scan(cfg.scan, seeds["scan"], rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
     t0 = stages.add("scan", t0)
 
-    n_src = len(source)
-    hint = {} if cfg.full_panoramas else _visible_hint(source, camera, traj)
-    key = (cfg.source, json.dumps(cfg.source_config, sort_keys=True), index, seeds["source"], tuple(hint.items()))
-    if _CACHE.get("last_pano_key") != key:  # one slot: a dry run renders its panorama once
-        pano = source.panorama(index % n_src if n_src else index, seeds["source"], **hint)
-        _CACHE["last_pano"] = dataclasses.replace(pano, rgb=None)  # the scan uses luminance only (~100 MB less)
-        del pano
-        _CACHE["last_pano_key"] = key
-    pano = _CACHE["last_pano"]
-    lum = np.asarray(pano.luminance, dtype=np.float32)
-    if lum.ndim != 2 or lum.shape[1] != 2 * lum.shape[0]:
-        raise PanoScanError(f"scene source {cfg.source!r} returned a panorama of shape {lum.shape}, not H x 2H")
-    scaled = (lum * np.float32(cfg.white_level / float(pano.y_white))).astype(np.float32)
+    pano, lum, scaled = _scene_panorama(cfg, source, camera, traj, index, seeds["source"])
     t0 = stages.add("source", t0)
 
     times = plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)

@@ -187,8 +187,7 @@ class EventSimulator:
         buf_t = np.empty(total, np.int64)
         buf_pix = np.empty(total, np.int32)
         buf_p = np.empty(total, np.int8)
-        old = getattr(self, "_buf_t", None)
-        if keep and old is not None:
+        if getattr(self, "_buf_t", None) is not None:
             for b, n in enumerate(self._block_n.tolist()):
                 if n:
                     o, d = int(self._block_base[b]), int(base[b])

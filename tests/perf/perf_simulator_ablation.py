@@ -53,9 +53,7 @@ def scene_clip(source: str, index: int, start: int, n: int) -> tuple[np.ndarray,
     seeds = G.scene_seeds(cfg.seed, index)
     src, renderer, camera = G._source(cfg), G._renderer(cfg), G.resolve_sensor(cfg.sensor)
     traj = sample_scan(cfg.scan, seeds["scan"], rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
-    pano = src.panorama(index % len(src) if len(src) else index, seeds["source"], **G._visible_hint(src, camera, traj))
-    lum = np.asarray(pano.luminance, np.float32)
-    scaled = (lum * np.float32(cfg.white_level / float(pano.y_white))).astype(np.float32)
+    _, _, scaled = G._scene_panorama(cfg, src, camera, traj, index, seeds["source"])
     times = plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)
     t = times[start:start + n]
     if len(t) < 2 * CHUNK:
