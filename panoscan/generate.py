@@ -29,7 +29,7 @@ from panoscan.provenance import provenance
 __all__ = [
     "MANIFEST_SCHEMA_VERSION", "SPLITS", "GenerateConfig", "PRESETS", "preset_config", "scene_id",
     "scene_split", "scene_seeds", "resolve_sensor", "make_scene", "generate", "GenerateReport",
-    "load_manifest", "config_hash",
+    "load_manifest", "config_hash", "pending_indices", "scene_record",
 ]
 
 MANIFEST_SCHEMA_VERSION = 1
@@ -431,18 +431,29 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     t0 = stages.add("write", t0)
     sha = file_sha256(final)
     stages.add("checksum", t0)
+    rec = scene_record(index, split, final, sha, n_events=n_events, n_pos=n_pos, traj=traj, frames=len(times),
+                       panorama=pano.id, thresholds=_thresholds(to_dict(sim_cfg)))
+    rec["timings"] = stages.seconds
+    return rec
+
+
+def _thresholds(sim: dict[str, Any]) -> tuple[float, float]:
+    return (float(sim.get("pos_threshold", float("nan"))), float(sim.get("neg_threshold", float("nan"))))
+
+
+def scene_record(index: int, split: str, path: Path, sha: str, *, n_events: int, n_pos: int, traj: Any,
+                 frames: int, panorama: str, thresholds: tuple[float, float]) -> dict[str, Any]:
+    """The manifest record of a complete scene file (what DATASET.md's statistics are made of)."""
     duration_us = int(traj.t_us[-1] - traj.t_us[0])
     return {
-        "scene_id": sid, "index": int(index), "split": split, "status": "complete",
-        "file": f"scenes/{sid}.h5", "sha256": sha, "bytes": final.stat().st_size,
-        "events": n_events, "positive_fraction": n_pos / n_events if n_events else 0.0,
-        "duration_us": duration_us, "frames": int(len(times)),
+        "scene_id": scene_id(index), "index": int(index), "split": split, "status": "complete",
+        "file": f"scenes/{path.name}", "sha256": sha, "bytes": path.stat().st_size,
+        "events": int(n_events), "positive_fraction": n_pos / n_events if n_events else 0.0,
+        "duration_us": duration_us, "frames": int(frames),
         "event_rate_hz": n_events / (duration_us * 1e-6) if duration_us else 0.0,
-        "panorama": pano.id, "scan": traj.preset,
+        "panorama": panorama, "scan": traj.preset,
         "speed_dps": float(traj.max_speed_dps),
-        "pos_threshold": float(getattr(sim_cfg, "pos_threshold", float("nan"))),
-        "neg_threshold": float(getattr(sim_cfg, "neg_threshold", float("nan"))),
-        "timings": stages.seconds,
+        "pos_threshold": thresholds[0], "neg_threshold": thresholds[1],
     }
 
 
@@ -481,24 +492,83 @@ def _write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def _adopt(path: Path, cfg: GenerateConfig, index: int, known: dict[str, Any] | None) -> dict[str, Any] | None:
-    """A record for an existing complete scene file, or None when it must be redone."""
-    from panoscan.format import Scene, file_sha256
+def _adopt(path: Path, cfg: GenerateConfig, index: int, known: dict[str, Any] | None
+           ) -> tuple[dict[str, Any] | None, str]:
+    """(record, "") for an existing complete scene file that is kept, or (None, why) when it must be redone.
+
+    A file the manifest lists as complete is kept only when its SHA-256 still matches the manifest's: a
+    file changed since (a flipped bit, a copy gone wrong) is redone, never re-certified. A file the manifest
+    does not know (renamed into place just before a crash, so its record never came back) is kept only when
+    it validates in full and was made by this config for this index; its record is rebuilt from the file.
+    """
+    from panoscan.format import Scene, file_sha256, validate
 
     try:
         sha = file_sha256(path)
-        if known and known.get("status") == "complete" and known.get("sha256") == sha:
-            return known
+    except PanoScanError as exc:
+        return None, str(exc)
+    if known and known.get("status") == "complete" and known.get("sha256"):
+        if known["sha256"] == sha:
+            return known, ""
+        return None, f"checksum {sha[:12]}... differs from manifest.json's {str(known['sha256'])[:12]}..."
+    problems = validate(path)
+    if problems:
+        return None, f"not a valid scene file ({problems[0]}{f' and {len(problems) - 1} more' if len(problems) > 1 else ''})"
+    try:
         with Scene(path) as sc:  # renamed into place only when complete: check it is ours
             attrs = sc.attrs
             if attrs.get("config_hash") != config_hash(cfg) or int(attrs.get("scene_index", -1)) != index:
-                return None
+                return None, "made by another config or for another index"
             n_events = int(sc.num_events)
-        return {"scene_id": scene_id(index), "index": index, "split": scene_split(cfg, index),
-                "status": "complete", "file": f"scenes/{path.name}", "sha256": sha,
-                "bytes": path.stat().st_size, "events": n_events, "adopted": True}
-    except Exception:  # noqa: BLE001 - an unreadable file is simply redone
+            n_pos = sum(int(np.count_nonzero(sc.read_field("p", i0, min(i0 + (1 << 22), n_events)) > 0))
+                        for i0 in range(0, n_events, 1 << 22))
+    except Exception as exc:  # noqa: BLE001 - an unreadable file is simply redone
+        return None, f"unreadable ({type(exc).__name__}: {exc})"
+    from panoscan.trajectories import sample_scan
+
+    traj = sample_scan(cfg.scan, scene_seeds(cfg.seed, index)["scan"], rate_hz=cfg.trajectory_rate_hz,
+                       **dict(cfg.scan_overrides))
+    rec = scene_record(index, scene_split(cfg, index), path, sha, n_events=n_events, n_pos=n_pos, traj=traj,
+                       frames=int(attrs.get("frames_rendered", 0)), panorama=str((attrs.get("source") or {}).get("id")),
+                       thresholds=_thresholds(attrs.get("simulator") or {}))
+    rec["adopted"] = True
+    return rec, ""
+
+
+def _resumable_manifest(cfg: GenerateConfig, out: Path) -> dict[str, Any] | None:
+    """The manifest of ``out`` to resume from (None: start anew); raises when ``out`` cannot take ``cfg``."""
+    if out.exists() and not out.is_dir():
+        raise PanoScanError(f"--out {out} is a file, not a dataset folder; give a folder (it is created if missing)")
+    manifest = load_manifest(out)
+    if manifest is None:
         return None
+    chash = config_hash(cfg)
+    complete = [r for r in manifest.get("scenes", {}).values() if r.get("status") == "complete"]
+    if manifest.get("config_hash") != chash and complete:
+        raise PanoScanError(
+            f"{out} holds {len(complete)} scenes made with another config (hash {manifest.get('config_hash')}"
+            f" != {chash}); use the same options to resume, or a new --out")
+    if manifest.get("config_hash") != chash:
+        return None  # nothing complete was made with the old config: start anew
+    beyond = sorted(r["scene_id"] for r in complete if int(r.get("index", 0)) >= cfg.n)
+    if beyond:
+        raise PanoScanError(f"{out} already holds {len(beyond)} scenes beyond --n {cfg.n} (e.g. {beyond[0]}); "
+                            f"use --n >= {max(int(r['index']) for r in complete) + 1}, or a new --out")
+    return manifest
+
+
+def pending_indices(cfg: GenerateConfig, out_dir: str | os.PathLike[str]) -> list[int]:
+    """Indices of the scenes a run of ``cfg`` into ``out_dir`` would make (all of them for a new folder).
+
+    Those are the scenes its manifest does not list as complete. Checksums are not read here; the run
+    itself checks them, and redoes a file that changed.
+
+    Raises:
+        PanoScanError: ``out_dir`` is a file, or holds scenes of another config or beyond ``cfg.n``.
+    """
+    manifest = _resumable_manifest(cfg, Path(out_dir))
+    recs = (manifest or {}).get("scenes", {})
+    return [i for i in range(int(cfg.n)) if recs.get(scene_id(i), {}).get("status") != "complete"]
 
 
 @dataclass
@@ -511,6 +581,7 @@ class GenerateReport:
     failed: dict[str, str]
     seconds: float
     manifest: dict[str, Any]
+    redone: dict[str, str] = field(default_factory=dict)  # existing files not kept, with why
 
     @property
     def ok(self) -> bool:
@@ -530,20 +601,8 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
 
     executor = executor or Executor()
     out = Path(out_dir)
-    manifest = load_manifest(out)
+    manifest = _resumable_manifest(cfg, out)
     chash = config_hash(cfg)
-    if manifest is not None:
-        complete = [r for r in manifest.get("scenes", {}).values() if r.get("status") == "complete"]
-        if manifest.get("config_hash") != chash and complete:
-            raise PanoScanError(
-                f"{out} holds {len(complete)} scenes made with another config (hash {manifest.get('config_hash')}"
-                f" != {chash}); use the same options to resume, or a new --out")
-        if manifest.get("config_hash") != chash:
-            manifest = None  # nothing complete was made with the old config: start anew
-        beyond = sorted(r["scene_id"] for r in complete if int(r.get("index", 0)) >= cfg.n)
-        if manifest is not None and beyond:
-            raise PanoScanError(f"{out} already holds {len(beyond)} scenes beyond --n {cfg.n} (e.g. {beyond[0]}); "
-                                f"use --n >= {max(int(r['index']) for r in complete) + 1}, or a new --out")
     preflight(cfg)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     (out / "splits").mkdir(exist_ok=True)
@@ -551,16 +610,18 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
     for partial in (out / "scenes").glob("*.partial*"):
         partial.unlink()
 
-    todo, skipped = [], []
+    todo, skipped, redone = [], [], {}
     for index in range(int(cfg.n)):
         sid = scene_id(index)
         path = out / "scenes" / f"{sid}.h5"
         if path.exists():
-            rec = _adopt(path, cfg, index, records.get(sid))
+            rec, why = _adopt(path, cfg, index, records.get(sid))
             if rec is not None:
                 records[sid] = rec
                 skipped.append(sid)
                 continue
+            redone[sid] = why
+            records.pop(sid, None)  # its old record certified a file that is gone now
             path.unlink()
         todo.append(index)
     for sid in [s for s in records if int(records[s].get("index", 0)) >= cfg.n]:
@@ -624,7 +685,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
             sid = scene_id(index)
             path = out / "scenes" / f"{sid}.h5"
             if records.get(sid, {}).get("status") != "complete" and path.exists():
-                rec = _adopt(path, cfg, index, None)
+                rec, _ = _adopt(path, cfg, index, None)
                 if rec is not None:
                     records[sid] = rec
                     failed.pop(sid, None)
@@ -641,7 +702,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
     from panoscan.dataset_card import write_card
 
     write_card(out, final, command=command)
-    return GenerateReport(out, done, skipped, failed, time.perf_counter() - started, final)
+    return GenerateReport(out, done, skipped, failed, time.perf_counter() - started, final, redone)
 
 
 def _write_splits(cfg: GenerateConfig, out: Path) -> None:

@@ -75,7 +75,7 @@ def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str
     import cv2
 
     from panoscan.format import Scene
-    from panoscan.geometry import event_map
+    from panoscan.geometry import event_map, sphere_fraction
 
     path = Path(path)
     out = Path(out) if out is not None else Path.cwd() / f"{path.stem}.png"  # never into the dataset folder
@@ -101,10 +101,11 @@ def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str
     scale = np.percentile(covered[covered > 0], 99) if np.any(covered > 0) else 1.0
     ev_img = np.log1p(counts) / np.log1p(max(scale, 1e-9))
     mask_img = np.where(mask > 0, 0.85, 0.15).astype(np.float32)
+    sphere = sphere_fraction(mask > 0)
     panels = [
         _label(_fit(_to_u8(luma), width), f"{attrs.get('scene_id', path.stem)}  GT luma {H}x{W}  "
                                           f"split {attrs.get('split', '?')}"),
-        _label(_fit(_to_u8(mask_img), width), f"coverage mask: {100 * float(mask.mean()):.1f} % of the sphere"),
+        _label(_fit(_to_u8(mask_img), width), f"coverage mask: {100 * sphere:.1f} % of the sphere"),
         _label(_fit(cv2.applyColorMap(_to_u8(ev_img), cv2.COLORMAP_INFERNO), width),
                f"event count on the sphere (stored trajectory): {n_ev:,} events, log scale"),
     ]
@@ -129,4 +130,5 @@ def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str
         from panoscan.errors import PanoScanError
 
         raise PanoScanError(f"cannot write {out}")
-    return out, {"events": n_ev, "coverage": float(mask.mean()), "frames_shown": len(frames)}
+    return out, {"events": n_ev, "coverage": float(mask.mean()), "coverage_sphere": sphere,
+                 "frames_shown": len(frames)}

@@ -122,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
     report = generate(cfg, args.out, executor=executor, progress=not (args.quiet or args.json), command=command)
     recs = [r for r in report.manifest["scenes"].values() if r.get("scene_id") in set(report.done)]
     data = {"out": str(report.out_dir), "done": len(report.done), "skipped": len(report.skipped),
-            "failed": report.failed, "seconds": report.seconds, "counts": report.manifest["counts"]}
+            "failed": report.failed, "redone": report.redone, "seconds": report.seconds,
+            "counts": report.manifest["counts"]}
     if args.profile:
         data["profile"] = _profile(recs)
     lines = [f"done {len(report.done)}, kept {len(report.skipped)} complete, failed {len(report.failed)} "
@@ -131,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
     if args.profile and recs:
         lines.append(_profile_table(recs))
     emit(args, data, "\n".join(lines))
+    for sid, why in sorted(report.redone.items()):  # an existing file thrown away is news, even with --quiet
+        print(f"REDONE {sid}: the existing file was not kept: {why}", file=sys.stderr)
     for sid, err in sorted(report.failed.items()):  # errors are printed even with --quiet / --json
         print(f"FAILED {sid}: {err}", file=sys.stderr)
     return 0 if report.ok else 1
@@ -197,8 +200,13 @@ def _kernel_builds() -> Iterator[dict]:
 def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
     import numpy as np
 
-    from panoscan.generate import iter_expected_frames, make_scene
+    from panoscan.generate import iter_expected_frames, make_scene, pending_indices
 
+    pending = pending_indices(cfg, args.out)
+    if not pending:
+        emit(args, {"n": cfg.n, "pending": 0, "estimated_seconds": 0.0, "estimated_bytes": 0.0},
+             f"nothing to do: all {cfg.n} scenes of {args.out} are listed complete in its manifest.json")
+        return 0
     k = executor.parallelism
     threads = worker_threads(k) if k > 1 else None  # what each of k local tasks gets (None: all of them)
     limited = threads_limited(threads) if threads else contextlib.nullcontext()
@@ -226,17 +234,18 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
     s_fixed = sum(fixed.values())
     b_frame = max((rec_a["bytes"] - rec_b["bytes"]) / df, 0.0)
     b_fixed = max(rec_a["bytes"] - b_frame * rec_a["frames"], 0.0)
-    sample = sorted(set(np.linspace(0, cfg.n - 1, num=min(cfg.n, 64)).astype(int).tolist()))
+    m = len(pending)
+    sample = sorted({pending[i] for i in np.linspace(0, m - 1, num=min(m, 64)).astype(int).tolist()})
     frames = np.array(list(iter_expected_frames(cfg, sample)), dtype=float)
     mean_frames = float(frames.mean())
     per_scene_s = s_fixed + s_frame * mean_frames
     per_scene_b = b_fixed + b_frame * mean_frames
-    total_s = per_scene_s * cfg.n / k
+    total_s = per_scene_s * m / k
     data = {
-        "n": cfg.n, "parallel_tasks": k, "calibration_seconds": calib_s,
+        "n": cfg.n, "pending": m, "parallel_tasks": k, "calibration_seconds": calib_s,
         "frames_per_scene_mean": mean_frames, "seconds_per_frame": s_frame, "fixed_seconds_per_scene": s_fixed,
         "seconds_per_scene": per_scene_s, "bytes_per_scene": per_scene_b,
-        "estimated_seconds": total_s, "estimated_bytes": per_scene_b * cfg.n,
+        "estimated_seconds": total_s, "estimated_bytes": per_scene_b * m,
         "calibration_stages": rec_a["timings"], "calibration_stages_first": rec_w["timings"],
         "calibration_threads": threads or current_threads(),
         "source_seconds_per_scene": fixed["source"], "kernels": kernels or None,
@@ -250,8 +259,9 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
         f"{rec_w['frames']}-frame warm-up) in {calib_s:.1f} s",
         f"per scene: {mean_frames:.0f} frames x {s_frame * 1e3:.2f} ms + {s_fixed:.2f} s fixed (panorama "
         f"{fixed['source']:.2f} s) = {per_scene_s:.1f} s of one task, {_size(per_scene_b)}",
-        f"estimate for {cfg.n} scenes on {k} parallel task(s): {_duration(total_s)}, "
-        f"{_size(per_scene_b * cfg.n)} ({where})",
+        (f"estimate for {cfg.n} scenes" if m == cfg.n else
+         f"estimate for the {m} of {cfg.n} scenes not yet complete in {args.out}") +
+        f" on {k} parallel task(s): {_duration(total_s)}, {_size(per_scene_b * m)} ({where})",
     ] + _kernel_note(kernels))
     emit(args, data, text)
     return 0

@@ -9,7 +9,6 @@ Events are read one field and one block at a time, so this is quick and light on
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +63,7 @@ def summarise(path: str | Path) -> dict[str, Any]:
     """The summary ``panoscan info`` prints (JSON-able)."""
     from panoscan.errors import FormatError
     from panoscan.format import Scene
+    from panoscan.geometry import sphere_fraction
 
     path = Path(path)
     size = path.stat().st_size if path.is_file() else None
@@ -92,11 +92,8 @@ def summarise(path: str | Path) -> dict[str, Any]:
         if sc.has_gt:
             mask = sc.gt_mask.astype(bool)
             h, w = mask.shape
-            lat = ((np.arange(h) + 0.5) / h - 0.5) * math.pi
-            wts = np.broadcast_to(np.cos(lat)[:, None], mask.shape)
             luma = sc.gt_luma
-            gt = {"shape": [h, w], "coverage": float(mask.mean()),
-                  "coverage_sphere": float(wts[mask].sum() / wts.sum()),
+            gt = {"shape": [h, w], "coverage": float(mask.mean()), "coverage_sphere": sphere_fraction(mask),
                   "luma_mean": float(luma.mean()), "luma_mean_seen": float(luma[mask].mean()) if mask.any() else None,
                   "y_white": sc.y_white, "linear": sc.gt_linear is not None}
         info["gt"] = gt

@@ -1,7 +1,7 @@
 """Look at scenes: a contact sheet of a scene source's panoramas (``--source``), or a scene file.
 
 ``panoscan inspect --source procedural --n 16 --out sheet.png`` renders the first N panoramas of a source
-(indices 0..N-1 with ``--seed``), tone-maps them (display luma of DESIGN.md: sRGB of Y / y_white, in
+(indices 0..N-1 with ``--seed``), tone-maps them (display luma of docs/FORMAT.md: sRGB of Y / y_white, in
 colour) and writes a labelled grid PNG. ``panoscan inspect SCENE.h5 [--out PNG]`` writes a scene file's
 contact sheet: GT luma, coverage mask, the event-count panorama (events mapped to the sphere with the stored
 trajectory and calibration: it must line up with the GT's edges), stored frames if any, and the trajectory.
@@ -28,11 +28,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a scene source: 'procedural' or NAME[:ARG] of the scenes registry")
     p.add_argument("--n", type=int, default=16, help="number of panoramas (indices 0..N-1)")
     p.add_argument("--seed", type=int, default=0,
-                   help="global seed: panorama i is the one `panoscan generate --seed S` makes for scene i")
+                   help="global seed: panorama i is the one `panoscan generate --seed S` makes for scene i, given "
+                        "the same source options (e.g. --height 128 for the tiny preset's panoramas)")
     p.add_argument("--out", default=None, metavar="PNG",
                    help="where to write the sheet (default: contact_sheet.png, or SCENE.png for a scene file)")
     p.add_argument("--height", type=int, default=256,
-                   help="panorama rows for sources that render (procedural); width is 2x")
+                   help="panorama rows for sources with a height option (procedural, synthetic); width is 2x")
     p.add_argument("--spp", type=int, default=None, help="samples per pixel for rendering sources")
     p.add_argument("--cols", type=int, default=4, help="tiles per row")
     p.add_argument("--tile-width", type=int, default=None, help="tile width in pixels (default 2 x height)")

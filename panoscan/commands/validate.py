@@ -35,6 +35,7 @@ def _dataset(folder: Path, checksum: bool) -> tuple[list[Any], int]:
     listed: set[Path] = set()
     n = 0
     records: dict[str, Any] = {}
+    manifest: Any = None
     if not man_path.exists():
         problems.append(Problem(str(man_path), "manifest", "missing: not a dataset folder"))
     else:
@@ -97,21 +98,39 @@ def _dataset(folder: Path, checksum: bool) -> tuple[list[Any], int]:
                 problems += validate(path)
     split_dir = folder / "splits"
     in_splits: set[str] = set()
-    if records and split_dir.is_dir():
+    planned = _planned_ids(manifest)
+    not_yet: list[str] = []
+    if (records or planned) and split_dir.is_dir():
         for sp in sorted(split_dir.glob("*.txt")):
             for line_no, sid in enumerate(sp.read_text().split(), 1):
                 in_splits.add(sid)
                 rec = records.get(sid)
-                if rec is None:
+                if rec is None and sid in planned:
+                    not_yet.append(sid)  # a planned scene of an unfinished run: reported once below
+                elif rec is None:
                     problems.append(Problem(str(sp), f"line {line_no}", f"{sid!r} is not in manifest.json"))
                 elif isinstance(rec, dict) and rec.get("split") not in (None, sp.stem):
                     problems.append(Problem(str(sp), f"line {line_no}",
                                             f"{sid!r} is in split {rec.get('split')!r} in manifest.json"))
+    if not_yet:
+        runs = manifest.get("runs") if isinstance(manifest, dict) else None
+        cmd = runs[-1].get("command") if isinstance(runs, list) and runs and isinstance(runs[-1], dict) else None
+        problems.append(Problem(str(man_path), "scenes", (
+            f"incomplete: {len(not_yet)} of the {len(planned)} planned scenes are not generated yet "
+            f"(e.g. {min(not_yet)}); rerun " + (f"`{cmd}`" if cmd else "the same generate command") + " to finish")))
     if records:
         for sid, rec in sorted(records.items()):
             if isinstance(rec, dict) and rec.get("status") == "complete" and sid not in in_splits:
                 problems.append(Problem(str(split_dir), sid, "complete scene is in no split file"))
     return problems, n
+
+
+def _planned_ids(manifest: Any) -> set[str]:
+    """The scene ids a dataset's generate run plans (``n`` in its manifest); empty when unknown."""
+    from panoscan.generate import scene_id
+
+    n = manifest.get("n") if isinstance(manifest, dict) else None
+    return {scene_id(i) for i in range(n)} if isinstance(n, int) and not isinstance(n, bool) and n > 0 else set()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -29,6 +29,7 @@ from panoscan.geometry.sphere import (
     event_map,
     events_to_directions,
     select_rotations,
+    sphere_fraction,
     view_extent,
 )
 
@@ -37,6 +38,6 @@ __all__ = [
     "angular_velocity", "axis_angle_quat", "hat", "interpolate_quats", "matrix_to_quat", "quat_angle",
     "quat_conjugate", "quat_identity", "quat_multiply", "quat_normalize", "quat_rotate", "quat_to_matrix",
     "quat_to_rotvec", "rotvec_to_quat", "slerp", "so3_exp", "so3_log", "vee",
-    "coverage_mask", "view_extent", "dir_to_equirect", "equirect_grid_dirs", "equirect_to_dir", "event_map",
+    "coverage_mask", "sphere_fraction", "view_extent", "dir_to_equirect", "equirect_grid_dirs", "equirect_to_dir", "event_map",
     "events_to_directions", "select_rotations",
 ]

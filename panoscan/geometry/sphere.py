@@ -18,7 +18,7 @@ from panoscan.geometry.camera import Camera
 from panoscan.geometry.rotations import interpolate_quats, matrix_to_quat, quat_angle, quat_to_matrix, slerp
 
 __all__ = ["dir_to_equirect", "equirect_to_dir", "equirect_grid_dirs", "coverage_mask", "view_extent", "event_map",
-           "events_to_directions", "select_rotations"]
+           "events_to_directions", "select_rotations", "sphere_fraction"]
 
 _CHUNK = 1 << 20
 
@@ -60,6 +60,23 @@ def equirect_to_dir(u: np.ndarray, v: np.ndarray, H: int, W: int) -> np.ndarray:
     phi, theta = np.broadcast_arrays(phi, theta)
     c = np.cos(theta)
     return np.stack([c * np.sin(phi), np.sin(theta), c * np.cos(phi)], axis=-1)
+
+
+def sphere_fraction(mask: np.ndarray) -> float:
+    """Fraction of the sphere's solid angle an equirectangular ``H x W`` mask covers (0..1).
+
+    Each row is weighted by its band's exact area, ``sin(theta_bottom) - sin(theta_top)``: a pixel share
+    (``mask.mean()``) overstates what a scan near the poles sees and understates the equator.
+
+    Raises:
+        PanoScanError: ``mask`` is not 2-D.
+    """
+    m = np.asarray(mask)
+    if m.ndim != 2 or m.size == 0:
+        raise PanoScanError(f"sphere_fraction needs a non-empty H x W mask, got shape {m.shape}")
+    H, W = m.shape
+    band = np.diff(np.sin((np.arange(H + 1) / H - 0.5) * math.pi)) / 2.0  # rows' shares, summing to 1
+    return float(np.dot(band, np.count_nonzero(m, axis=1) / W))
 
 
 @functools.lru_cache(maxsize=8)

@@ -129,6 +129,48 @@ def test_corrupt_scene_is_redone(tmp_path):
     assert _events(victim) == good
 
 
+def test_changed_scene_is_redone_not_recertified(tmp_path, capsys):
+    # one byte changed in a complete file: its checksum no longer matches the manifest, so resume must redo
+    # it (and say so), never adopt the changed file and write its checksum into the manifest
+    out = tmp_path / "ds"
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "2", "--quiet"]) == 0
+    victim = out / "scenes" / f"{scene_id(1)}.h5"
+    want = json.loads((out / "manifest.json").read_text())["scenes"][scene_id(1)]
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "2", "--json"]) == 0
+    cap = capsys.readouterr()
+    assert f"REDONE {scene_id(1)}" in cap.err and "checksum" in cap.err
+    got = json.loads(cap.out)
+    assert got["done"] == 1 and got["skipped"] == 1 and list(got["redone"]) == [scene_id(1)]
+    rec = json.loads((out / "manifest.json").read_text())["scenes"][scene_id(1)]
+    assert rec["sha256"] == want["sha256"] == hashlib.sha256(victim.read_bytes()).hexdigest()
+    assert "adopted" not in rec
+    assert main(["validate", str(out)]) == 0
+
+
+def test_unrecorded_file_is_adopted_with_its_full_record_only_when_valid(tmp_path):
+    # a file renamed into place whose record never reached the manifest (a crash in between) is kept when it
+    # validates, and its record is rebuilt in full (DATASET.md's statistics need it); an invalid one is redone
+    cfg = preset_config("tiny", n=3)
+    generate(cfg, tmp_path, progress=False)
+    path = tmp_path / "manifest.json"
+    manifest = json.loads(path.read_text())
+    want = {sid: manifest["scenes"].pop(sid) for sid in (scene_id(1), scene_id(2))}
+    path.write_text(json.dumps(manifest))
+    with h5py.File(tmp_path / "scenes" / f"{scene_id(2)}.h5", "r+") as f:
+        f["events/p"][0] = 0  # a polarity the schema forbids
+    report = generate(cfg, tmp_path, progress=False)
+    assert report.skipped == [scene_id(0), scene_id(1)] and report.done == [scene_id(2)]
+    assert "polarity" in report.redone[scene_id(2)]
+    got = report.manifest["scenes"][scene_id(1)]
+    assert got.pop("adopted") is True
+    assert got == {k: v for k, v in want[scene_id(1)].items() if k != "timings"}
+    card = (tmp_path / "DATASET.md").read_text()
+    assert "Scan presets: yaw-sweep 3\n" in card  # the tiny preset's scans are all yaw sweeps
+
+
 def test_determinism_across_runs_workers_and_dask(tmp_path, monkeypatch):
     # SOURCE_DATE_EPOCH fixes the one time stamp (the `created` attribute): then whole files must match
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
@@ -256,6 +298,12 @@ def test_inspect_scene_writes_a_contact_sheet(tiny_dataset, tmp_path, capsys):
     with h5py.File(tiny_dataset / "scenes" / f"{scene_id(0)}.h5", "r") as f:
         assert facts["events"] == f["events/t"].shape[0]
         assert abs(facts["coverage"] - f["gt/mask"][...].mean()) < 1e-9
+    # the sheet's "% of the sphere" is the solid-angle share `info` prints, not the pixel share
+    assert main(["info", str(tiny_dataset / "scenes" / f"{scene_id(0)}.h5"), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    gt = info["gt"] if "gt" in info else info[0]["gt"]
+    assert facts["coverage_sphere"] == pytest.approx(gt["coverage_sphere"], abs=1e-12)
+    assert abs(facts["coverage_sphere"] - facts["coverage"]) > 1e-3
 
 
 def _children(pid: int) -> list[int]:
@@ -354,6 +402,32 @@ def test_dry_run_estimates_and_writes_nothing(tmp_path, capsys):
     assert numba.get_num_threads() == threads_before
 
 
+def test_dry_run_estimates_only_what_is_left(tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "3", "--quiet"]) == 0
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "3", "--dry-run"]) == 0
+    assert "nothing to do: all 3 scenes" in capsys.readouterr().out
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "8", "--dry-run", "--json"]) == 0
+    est = json.loads(capsys.readouterr().out)
+    assert est["n"] == 8 and est["pending"] == 5
+    assert est["estimated_seconds"] == pytest.approx(est["seconds_per_scene"] * 5)
+    assert est["estimated_bytes"] == pytest.approx(est["bytes_per_scene"] * 5)
+    assert len(list((out / "scenes").glob("*.h5"))) == 3  # the dry run wrote nothing there
+    # a config the folder cannot take is refused as the run itself would
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "8", "--seed", "5", "--dry-run"]) == 1
+    assert "another config" in capsys.readouterr().err
+
+
+def test_out_that_is_a_file_is_refused(tmp_path, capsys):
+    target = tmp_path / "a_file"
+    target.write_text("not a folder")
+    for extra in ([], ["--dry-run"]):
+        assert main(["generate", "--out", str(target), "--preset", "tiny", "--n", "1", *extra]) == 1
+        err = capsys.readouterr().err
+        assert "is a file, not a dataset folder" in err and "Traceback" not in err
+    assert target.read_text() == "not a folder"
+
+
 @pytest.mark.mitsuba
 def test_dry_run_says_what_the_world_paid_in_kernel_builds(tmp_path, capsys):
     """A procedural world compiles Dr.Jit kernels; the dry run counts them and says whether it paid them."""
@@ -429,6 +503,37 @@ def test_validate_catches_split_problems(tiny_dataset, tmp_path, capsys):
         f.attrs["split"] = "test"
     assert main(["validate", str(ds), "--no-checksum"]) == 1
     assert "attrs/split: 'test', manifest.json says 'train'" in capsys.readouterr().out
+
+
+def test_validate_reports_an_unfinished_dataset_once(tiny_dataset, tmp_path, capsys):
+    # a run stopped early: its split files list every planned scene, the manifest the finished ones. One
+    # problem says so and how to finish; a split entry outside the plan is still reported on its own line
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, ds)
+    manifest = json.loads((ds / "manifest.json").read_text())
+    gone = [scene_id(2), scene_id(3)]
+    for sid in gone:
+        manifest["scenes"].pop(sid)
+        (ds / "scenes" / f"{sid}.h5").unlink()
+    (ds / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["validate", str(ds)]) == 1
+    out = capsys.readouterr().out
+    lines = [ln for ln in out.splitlines() if ln.strip() and "checked" not in ln]
+    assert len(lines) == 1 and "incomplete: 2 of the 4 planned scenes are not generated yet" in lines[0]
+    assert "rerun `panoscan generate" in lines[0]
+    with (ds / "splits" / "train.txt").open("a") as fh:
+        fh.write("scene_000099\n")
+    assert main(["validate", str(ds)]) == 1
+    assert "'scene_000099' is not in manifest.json" in capsys.readouterr().out
+    # nothing finished at all is incomplete too, not "all valid"
+    manifest["scenes"] = {}
+    (ds / "manifest.json").write_text(json.dumps(manifest))
+    shutil.rmtree(ds / "scenes")
+    (ds / "splits" / "train.txt").write_text("".join(f"{scene_id(i)}\n" for i in (1, 2, 3)))
+    assert main(["validate", str(ds)]) == 1
+    assert "incomplete: 4 of the 4 planned scenes" in capsys.readouterr().out
 
 
 def test_bad_names_fail_before_anything_is_written(tmp_path, capsys):

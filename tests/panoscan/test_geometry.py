@@ -347,3 +347,30 @@ def test_event_map_validates_input(scan_events) -> None:
     with pytest.raises(PanoScanError, match="batch"):
         event_map(ev, cam, t_us, q, H, W, batch=0)
     assert event_map(ev[:0], cam, t_us, q, H, W).sum() == 0
+
+
+def test_sphere_fraction_is_the_solid_angle_share() -> None:
+    from panoscan.geometry import sphere_fraction
+
+    H, W = 64, 128
+    lat = ((np.arange(H) + 0.5) / H - 0.5) * 180.0  # row centres, degrees
+    assert sphere_fraction(np.ones((H, W), bool)) == pytest.approx(1.0, abs=1e-15)
+    assert sphere_fraction(np.zeros((H, W), bool)) == 0.0
+    assert sphere_fraction(np.repeat((lat < 0)[:, None], W, 1)) == pytest.approx(0.5, abs=1e-15)  # a hemisphere
+    # the band within 30 degrees of the equator covers sin 30 = 1/2 of the sphere (at H = 12 a row spans
+    # 15 degrees, so rows 4..7 are that band exactly)
+    m = np.zeros((12, 24), bool)
+    m[4:8] = True
+    assert sphere_fraction(m) == pytest.approx(0.5, abs=1e-12)
+    # an independent estimate: uniform directions on the sphere falling into a random mask
+    rng = np.random.default_rng(3)
+    mask = rng.random((H, W)) < (np.abs(lat) / 90.0)[:, None]  # denser towards the poles: 1 - 2 / pi of the sphere
+    d = rng.normal(size=(400_000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    u, v = dir_to_equirect(d, H, W)
+    hits = mask[np.clip(v.astype(int), 0, H - 1), np.clip(u.astype(int), 0, W - 1)]
+    assert sphere_fraction(mask) == pytest.approx(hits.mean(), abs=3e-3)
+    assert sphere_fraction(mask) == pytest.approx(1.0 - 2.0 / math.pi, abs=0.01)
+    assert abs(sphere_fraction(mask) - mask.mean()) > 0.1  # the pixel share (~1/2) is not it
+    with pytest.raises(PanoScanError, match="H x W"):
+        sphere_fraction(np.ones(5, bool))
