@@ -26,19 +26,38 @@ Results (DESIGN.md "Results"; the split is part of the path, so runs on differen
     OUT/<dataset>/<split>/<label>/summary.json              metric specs, aggregates, failures
     OUT/<dataset>/<split>/<label>/reconstructions/<id>.npz  full-precision luma, mask, trajectory
     OUT/<dataset>/<split>/<label>/reconstructions/<id>.png  8-bit luma (+ <id>.mask.png when the mask is partial)
-    OUT/<dataset>/_scenes/<id>/{gt,events}.png              ground truth and event image, once per scene
+    OUT/<dataset>/_scenes/<id>/{gt,events}.png              ground truth and event image, once per scene file
+    OUT/<dataset>/_scenes/<id>/scene.json                   the scene file's sha256 those images were made from
     OUT/.cache/<dataset>/<id>-HxW.npz                        reference-free event contexts (a cache: deletable)
+    OUT/.cache/<dataset>/checksums.json                      sha256 of scene files the manifest lists none for
 
 ``<label>`` is the method's name, with ``@<alignment>`` appended when the alignment is not ``none``, unless
 given. ``summary.json`` is rebuilt after every run from every per-scene file of the split in the folder that
 has the run's key: a run on a few scenes (``scene_ids``) adds to the summary instead of shrinking it; files
 of another key (an earlier configuration) are listed as ``stale`` and scenes never run as ``not_run``.
 
-A rerun skips the scenes whose result file is ``ok`` with the same run key (a hash of the method name,
-version, configuration, alignment and metric set) and no metric error. A scene that is ``ok`` with the same
-method key (name, version, configuration) but another run key or a metric error is scored again from its
-stored ``.npz`` without running the method (``rescore=True`` does this for every scene). Failed scenes are
-run again; ``force=True`` runs every scene again.
+Every result records the sha256 of the scene file it was made from (``scene_sha256``: the manifest's
+checksum, which ``panoscan generate`` writes, else the file's own hash) and the summary the dataset's
+identity (name, folder, config hash): a stored result counts for a scene only while the scene file is the
+same, so a regenerated or different dataset under the same name is run and scored afresh and a summary
+never mixes two datasets (results of another scene file are listed as ``replaced`` when run again, and as
+``stale`` in a summary until then). A rerun skips the scenes whose result file is ``ok`` with the same
+scene file, the same run key (a hash of the method name, version, configuration, alignment and metric set)
+and no metric error. A scene that is ``ok`` with the same scene file and method key (name, version,
+configuration) but another run key or a metric error is scored again from its stored ``.npz`` without
+running the method (``rescore=True`` does this for every scene). Failed scenes are run again;
+``force=True`` runs every scene again. Results of schema 2 (which record no scene checksum) are run again.
+
+A metric that returns NaN with a :class:`benchmark.metrics.full_reference.MetricWarning` (BRISQUE without a
+large enough valid rectangle, SSIM without a window inside the mask) is *undefined* on that scene: a result,
+stored as null with its reason under ``metric_undefined``, counted apart (``n_undefined``), never averaged
+in and never scored again on a rerun. Any other exception or non-finite value is a metric error
+(``metric_errors``), and the scene is scored again on the next run.
+
+A dataset whose split lists scenes that are not complete (an interrupted ``generate``: no scene file, or
+not ``complete`` in ``manifest.json``) is refused, naming how many are missing; ``complete_only=True``
+(``bench --complete-only``) runs the complete ones and lists the others as ``dataset_missing`` in the
+summary, never as failures of the method.
 """
 
 from __future__ import annotations
@@ -69,13 +88,16 @@ from panoscan.config import apply_overrides, to_dict
 from panoscan.errors import PanoScanError, UnknownNameError, did_you_mean, unknown_name
 from panoscan.provenance import provenance
 
-__all__ = ["run_benchmark", "RunResult", "Dataset", "open_dataset", "run_key", "method_key", "metric_specs",
+__all__ = ["run_benchmark", "RunResult", "Dataset", "open_dataset", "scene_checksums", "run_key", "method_key",
+           "metric_specs",
            "RESULT_SCHEMA_VERSION", "SUMMARY_SCHEMA_VERSION", "ALIGNMENTS", "DEFAULT_PANO_SHAPE",
            "score_reconstruction"]
 
 #: 2: the split is in the path, method_key and reconstruction.npz recorded, the summary covers the split.
-RESULT_SCHEMA_VERSION = 2
-SUMMARY_SCHEMA_VERSION = 2
+#: 3: scene_sha256 and dataset_identity recorded (results of another scene file are not reused),
+#: metric_undefined (NaN with its reason) apart from metric_errors; the summary lists dataset_missing.
+RESULT_SCHEMA_VERSION = 3
+SUMMARY_SCHEMA_VERSION = 3
 ALIGNMENTS: tuple[str, ...] = ("none", "affine", "histogram")
 #: Panorama shape for scenes without a ground-truth panorama and without a ``pano_shape`` attribute.
 DEFAULT_PANO_SHAPE = (512, 1024)
@@ -112,6 +134,40 @@ class Dataset:
         """Where a scene's file lives."""
         return self.root / "scenes" / f"{scene_id}.h5"
 
+    def scene_record(self, scene_id: str) -> dict[str, Any] | None:
+        """The manifest's record of a scene (``status``, ``sha256``, ...), None when it lists none."""
+        scenes = self.manifest.get("scenes")
+        rec = scenes.get(scene_id) if isinstance(scenes, dict) else None
+        return rec if isinstance(rec, dict) else None
+
+    def incomplete(self, scene_ids: Sequence[str]) -> list[str]:
+        """The scenes of ``scene_ids`` that are not complete, in order.
+
+        A scene is not complete when its file is missing or, when the manifest tracks each scene's status
+        (``panoscan generate`` does), when the manifest does not list it as ``complete``.
+        """
+        scenes = self.manifest.get("scenes")
+        tracked = isinstance(scenes, dict) and any(isinstance(r, dict) and "status" in r for r in scenes.values())
+        out = []
+        for sid in scene_ids:
+            if not self.scene_path(sid).is_file():
+                out.append(sid)
+            elif tracked and (self.scene_record(sid) or {}).get("status") != "complete":
+                out.append(sid)
+        return out
+
+    def identity(self) -> dict[str, Any]:
+        """What identifies the dataset in results: name, folder, the manifest's config hash and date."""
+        return {"name": self.name, "data_dir": str(self.root.resolve()),
+                "config_hash": self.manifest.get("config_hash"), "created": self.manifest.get("created")}
+
+    def generate_command(self) -> str | None:
+        """The last ``panoscan generate`` command the manifest records, if any."""
+        runs = self.manifest.get("runs")
+        if isinstance(runs, list) and runs and isinstance(runs[-1], dict) and runs[-1].get("command"):
+            return str(runs[-1]["command"])
+        return None
+
 
 def open_dataset(data_dir: str | Path) -> Dataset:
     """Open a dataset folder (its name: the manifest's ``name``, else the folder's name).
@@ -139,6 +195,44 @@ def open_dataset(data_dir: str | Path) -> Dataset:
     name = str(manifest.get("name") or root.resolve().name)
     name = re.sub(r"[^A-Za-z0-9._+@-]", "_", name)
     return Dataset(root=root, name=name, manifest=manifest)
+
+
+def scene_checksums(ds: Dataset, scene_ids: Sequence[str], cache: Path | None = None) -> dict[str, str]:
+    """The sha256 of each scene file: the manifest's checksum when it lists one, else the file's own.
+
+    Args:
+        ds: the dataset.
+        scene_ids: scenes whose files exist.
+        cache: a JSON file remembering the hashes computed here, keyed by path, size and modification
+            time (datasets without checksums in their manifest are then hashed once, not on every call).
+
+    Raises:
+        PanoScanError: a scene file cannot be read.
+    """
+    from panoscan.format import file_sha256
+
+    out: dict[str, str] = {}
+    memo: dict[str, Any] = (_load_json(cache) or {}) if cache is not None else {}
+    changed = False
+    for sid in scene_ids:
+        rec = ds.scene_record(sid) or {}
+        if rec.get("sha256") and rec.get("status", "complete") == "complete":
+            out[sid] = str(rec["sha256"])
+            continue
+        path = ds.scene_path(sid)
+        st = path.stat()
+        key = str(path.resolve())
+        stamp = [st.st_size, st.st_mtime_ns]
+        hit = memo.get(key)
+        if isinstance(hit, dict) and hit.get("stamp") == stamp and hit.get("sha256"):
+            out[sid] = str(hit["sha256"])
+            continue
+        out[sid] = file_sha256(path)
+        memo[key] = {"stamp": stamp, "sha256": out[sid]}
+        changed = True
+    if cache is not None and changed:
+        _write_json(cache, memo)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -231,6 +325,7 @@ class _SceneInfo:
     has_gt_poses: bool
     num_events: int | None
     duration_s: float | None
+    sha256: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -239,7 +334,7 @@ class _SceneInfo:
         return d
 
 
-def _scene_info(scene_id: str, path: Path) -> _SceneInfo:
+def _scene_info(scene_id: str, path: Path, sha256: str = "") -> _SceneInfo:
     from panoscan.format import Scene as SceneFile
 
     with SceneFile(path) as f:
@@ -259,7 +354,8 @@ def _scene_info(scene_id: str, path: Path) -> _SceneInfo:
         return _SceneInfo(scene_id=scene_id, path=path, pano_shape=shape, real=_is_real(attrs),
                           has_gt=gt_shape is not None, has_gt_poses=traj is not None and len(traj[0]) > 0,
                           num_events=_maybe(lambda: int(f.num_events)),
-                          duration_s=None if t_range is None else (int(t_range[1]) - int(t_range[0])) * 1e-6)
+                          duration_s=None if t_range is None else (int(t_range[1]) - int(t_range[0])) * 1e-6,
+                          sha256=sha256)
 
 
 class _ContextCache:
@@ -288,14 +384,14 @@ class _ContextCache:
         return self._value
 
 
-def _call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> tuple[Any, list[str]]:
-    """Call a metric, returning its value and the messages of the warnings it raised."""
+def _call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> tuple[Any, list[Any]]:
+    """Call a metric, returning its value and the warnings it raised (``warnings.WarningMessage``)."""
     import warnings
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         value = fn(*args, **kwargs)
-    return value, [str(w.message) for w in caught]
+    return value, list(caught)
 
 
 def score_reconstruction(recon: Reconstruction, scene_file: Any, info: _SceneInfo, metrics: dict[str, Any],
@@ -312,17 +408,23 @@ def score_reconstruction(recon: Reconstruction, scene_file: Any, info: _SceneInf
         alignment: the alignment mode before full-reference metrics.
         explicit: the metrics were named by the user (reference-free ones then run on every scene).
         contexts: the per-scene cache of reference-free contexts.
-        info_out: receives ``alignment`` (the fitted alignment's record) when given.
+        info_out: receives ``alignment`` (the fitted alignment's record) and ``undefined`` (name -> reason
+            of the metrics that returned NaN with a ``MetricWarning``) when given.
 
     Returns:
-        (name -> value or None when it failed, name -> "Type: message" of the failures). Metrics that do
-        not apply to the scene (no ground truth, no trajectory, synthetic scene for a reference-free
-        metric) are absent from both.
+        (name -> value or None when it failed or is undefined, name -> "Type: message" of the failures).
+        A metric that returns NaN with a ``MetricWarning`` is undefined on the scene: None in the values,
+        its reason in ``info_out["undefined"]``, not a failure. Metrics that do not apply to the scene (no
+        ground truth, no trajectory, synthetic scene for a reference-free metric) are absent from all.
     """
+    from benchmark.metrics.full_reference import MetricWarning
+
     info_out = info_out if info_out is not None else {}
     contexts = contexts or _ContextCache()
     values: dict[str, float | None] = {}
     errors: dict[str, str] = {}
+    undefined: dict[str, str] = {}
+    info_out["undefined"] = undefined
     gt: tuple[np.ndarray, np.ndarray] | None = None
     aligned: np.ndarray | None = None
     ref_traj: Any = None
@@ -365,8 +467,13 @@ def score_reconstruction(recon: Reconstruction, scene_file: Any, info: _SceneInf
                                     "reference_free, trajectory)")
             value, caught = value
             value = float(value)
+            reasons = [str(w.message) for w in caught if issubclass(w.category, MetricWarning)]
+            if math.isnan(value) and reasons:  # undefined on this input, with its reason: a result
+                values[name] = None
+                undefined[name] = "; ".join(reasons)
+                continue
             if not math.isfinite(value):
-                why = f" ({'; '.join(caught)})" if caught else ""
+                why = f" ({'; '.join(str(w.message) for w in caught)})" if caught else ""
                 raise PanoScanError(f"metric {name!r} returned a non-finite value ({value}){why}")
             values[name] = value
         except Exception as exc:  # a failing metric is recorded, never silently dropped
@@ -535,10 +642,19 @@ def _build_method(method_name: str, method_args: Any) -> tuple[type, Any, dict[s
 
 
 def _save_scene_images(scene_dir: Path, scene_file: Any, info: _SceneInfo) -> str | None:
-    """GT and event image of a scene for the leaderboard's grid (once per dataset); returns a note on failure."""
+    """GT and event image of a scene for the leaderboard's grid; returns a note on failure.
+
+    Written once per scene file: ``scene.json`` beside them records the scene file's sha256, and images
+    made from another scene file (a regenerated or different dataset of the same name) are made again.
+    """
     from benchmark.images import accumulate_events, normalise_event_map, write_png
 
     notes = []
+    marker = scene_dir / "scene.json"
+    if (_load_json(marker) or {}).get("scene_sha256") != info.sha256:
+        for name in ("gt.png", "events.png"):
+            (scene_dir / name).unlink(missing_ok=True)
+        _write_json(marker, {"scene_id": info.scene_id, "scene_sha256": info.sha256, "path": str(info.path.resolve())})
     if info.has_gt and not (scene_dir / "gt.png").exists():
         try:
             write_png(scene_dir / "gt.png", np.asarray(scene_file.gt_luma, dtype=np.float32))
@@ -575,47 +691,79 @@ def _select_scenes(ds: Dataset, split: str, split_ids: list[str], scene_ids: Seq
     return ids
 
 
+def _check_threads(threads: Any) -> int | None:
+    """``threads`` as an int >= 1, or None.
+
+    Raises:
+        PanoScanError: not a whole number >= 1.
+    """
+    if threads is None:
+        return None
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or int(threads) < 1:
+        raise PanoScanError(f"threads must be a whole number >= 1 (or unset, for the libraries' defaults), "
+                            f"got {threads!r}")
+    return int(threads)
+
+
+def _refuse_incomplete(ds: Dataset, split: str, ids: list[str], missing: list[str]) -> PanoScanError:
+    """The error for chosen scenes that the dataset lacks (an interrupted or failed generate)."""
+    shown = ", ".join(missing[:5]) + (f", ... ({len(missing)} in all)" if len(missing) > 5 else "")
+    cmd = ds.generate_command()
+    again = f"rerun `{cmd}`" if cmd else "rerun the `panoscan generate` command that made it"
+    n_ok = len(ids) - len(missing)
+    only = (f", or pass --complete-only (complete_only=True) to bench only the {n_ok} complete "
+            f"scene{'s' if n_ok != 1 else ''}" if n_ok else "")
+    return PanoScanError(f"{ds.root} is incomplete: {len(missing)} of the {len(ids)} chosen scenes of split "
+                         f"{split!r} are not complete (no scene file, or not 'complete' in manifest.json: "
+                         f"{shown}); {again} to finish the dataset (it resumes){only}")
+
+
 def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", scene_ids: Sequence[str] | None = None,
                   method_args: Any = None, workers: int = 1, timeout_s: float | None = None,
                   out_dir: str | Path | None = None, metrics: Sequence[str] | None = None,
                   alignment: str = "none", *, label: str | None = None, threads: int | None = None,
                   scene_images: bool = True, progress: bool | Callable[[dict[str, Any]], None] = False,
-                  rescore: bool = False, force: bool = False) -> RunResult:
+                  rescore: bool = False, force: bool = False, complete_only: bool = False) -> RunResult:
     """Run a registered method over a split, score it and write the result files.
 
-    Which scenes run: a scene whose result is ``ok`` with the same run key and no metric error is skipped;
-    one that is ``ok`` with the same method key (name, version, configuration) and a stored full-precision
-    reconstruction is scored again without running the method (its metric set or alignment changed, a
-    metric failed, or ``rescore``); every other scene (failed, never run, another configuration) runs.
+    Which scenes run: a scene whose result is ``ok`` for the same scene file (``scene_sha256``) with the
+    same run key and no metric error is skipped; one that is ``ok`` for the same scene file with the same
+    method key (name, version, configuration) and a stored full-precision reconstruction is scored again
+    without running the method (its metric set or alignment changed, a metric failed, or ``rescore``);
+    every other scene (failed, never run, another configuration, another scene file) runs.
 
     Args:
         method_name: a name in the ``methods`` registry.
         data_dir: the dataset folder.
         split: which ``splits/<split>.txt``.
         scene_ids: a subset of the split (in this order); None = the whole split. The summary still covers
-            every scene of the split with a result of this run key.
+            every scene of the split with a result of this run key on the same scene file.
         method_args: configuration overrides: a dict, ``key=value`` strings, or a Config instance.
-        workers: how many scenes run at a time (one child process each).
+        workers: how many scenes run at a time (one child process each), >= 1.
         timeout_s: wall-clock limit per scene for the method (its setup and reconstruction, not the
-            interpreter start); None = no limit.
+            interpreter start), > 0; None = no limit.
         out_dir: the results root (default ``results``).
         metrics: metric names; None = every registered metric that can be loaded.
         alignment: ``none`` (the paper's protocol), ``affine`` or ``histogram`` before full-reference metrics.
         label: the results folder and leaderboard row name (default the method name, with ``@<alignment>``
             appended when the alignment is not ``none``), to keep runs with different configurations apart.
-        threads: when set, OMP/MKL/OpenBLAS/Numba thread counts of each child.
+        threads: when set (>= 1), OMP/MKL/OpenBLAS/Numba thread counts of each child.
         scene_images: store the ground truth and event image of each scene for the leaderboard's grid.
         progress: True for a tqdm bar on stderr, or a callable called with each scene's record.
         rescore: score again every chosen scene with a stored reconstruction of this method key (no method
             run); scenes without one run as usual.
         force: run the method on every chosen scene again, whatever is stored.
+        complete_only: when some chosen scenes are not complete in the dataset (an interrupted
+            ``generate``), run the complete ones and list the others as ``dataset_missing`` in the summary
+            instead of refusing.
 
     Returns:
         The :class:`RunResult` (summary as written to ``summary.json``).
 
     Raises:
         PanoScanError: bad arguments, a dataset that is not one, an unknown method, metric, split or
-            scene, an empty split, a missing extra. Failures of the method on a scene are recorded, not raised.
+            scene, an empty split, a missing extra, chosen scenes missing from the dataset (unless
+            ``complete_only``). Failures of the method on a scene are recorded, not raised.
     """
     t_run = time.perf_counter()
     if alignment not in ALIGNMENTS:
@@ -623,6 +771,7 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     if int(workers) < 1:
         raise PanoScanError(f"workers must be >= 1, got {workers}")
     workers = int(workers)
+    threads = _check_threads(threads)
     if timeout_s is not None and not float(timeout_s) > 0:
         raise PanoScanError(f"timeout must be > 0 seconds, got {timeout_s}")
     label = label or _default_label(method_name, alignment)
@@ -637,6 +786,11 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
         raise PanoScanError(f"split {split!r} of {ds.root} is empty ({ds.root / 'splits' / f'{split}.txt'} "
                             "lists no scenes)")
     ids = split_ids if scene_ids is None else _select_scenes(ds, split, split_ids, scene_ids)
+    dataset_missing = ds.incomplete(split_ids)
+    missing = [sid for sid in ids if sid in dataset_missing]
+    if missing and (not complete_only or len(missing) == len(ids)):
+        raise _refuse_incomplete(ds, split, ids, missing)
+    ids = [sid for sid in ids if sid not in dataset_missing]
     cls, _cfg, method, ref = _build_method(method_name, method_args)
     check_requires(tuple(cls.requires or ()), f"method {method_name!r}")
     metric_objs, specs, unavailable = metric_specs(metrics)
@@ -650,6 +804,8 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     mkey = method_key(method)
 
     out_root = Path(out_dir) if out_dir is not None else Path("results")
+    present = [sid for sid in split_ids if sid not in dataset_missing]
+    checksums = scene_checksums(ds, present, out_root / ".cache" / ds.name / "checksums.json")
     mdir = out_root / ds.name / split / label
     (mdir / "reconstructions").mkdir(parents=True, exist_ok=True)
     prov = provenance()
@@ -657,8 +813,13 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     records: dict[str, dict[str, Any]] = {}
     todo: list[str] = []
     to_rescore: list[tuple[str, dict[str, Any]]] = []
+    replaced: list[str] = []
     for sid in ids:
         rec = _load_json(mdir / f"{sid}.json")
+        if rec and rec.get("scene_sha256") != checksums[sid]:
+            replaced.append(sid)  # a result of another scene file (or of schema 2, which records none)
+            todo.append(sid)
+            continue
         ok = bool(rec) and rec.get("status") == "ok"
         if force or not ok:
             todo.append(sid)
@@ -679,15 +840,17 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     notify = progress if callable(progress) else None
 
     base = {"schema_version": RESULT_SCHEMA_VERSION, "kind": "panoscan.result", "dataset": ds.name,
-            "data_dir": str(ds.root.resolve()), "split": split, "method": method, "label": label,
-            "run_key": key, "method_key": mkey, "alignment": alignment, "metric_specs": specs}
+            "data_dir": str(ds.root.resolve()), "dataset_identity": ds.identity(), "split": split,
+            "method": method, "label": label, "run_key": key, "method_key": mkey, "alignment": alignment,
+            "metric_specs": specs}
     env = _child_env(threads)
     contexts = _ContextCache(out_root / ".cache" / ds.name)
     scoring = _Scoring(metrics=metric_objs, alignment=alignment, explicit=metrics is not None, contexts=contexts,
                        mdir=mdir, scenes_dir=out_root / ds.name / "_scenes", scene_images=scene_images)
 
     def finish(sid: str, rec: dict[str, Any]) -> None:
-        rec = {**base, "scene_id": sid, **rec, "provenance": {**prov, "created": _now()}}
+        rec = {**base, "scene_id": sid, "scene_sha256": checksums[sid], **rec,
+               "provenance": {**prov, "created": _now()}}
         _write_json(mdir / f"{sid}.json", rec)
         records[sid] = rec
         if bar is not None:
@@ -708,7 +871,7 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
                 finish(sid, _failure("error", "MissingSceneFile", f"scene file {path} does not exist"))
                 return
             try:
-                info = _scene_info(sid, path)
+                info = _scene_info(sid, path, checksums[sid])
             except Exception as exc:
                 finish(sid, _failure("error", type(exc).__name__, f"{path}: cannot read the scene: {exc}"))
                 return
@@ -727,7 +890,7 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
                 if not done:
                     if to_rescore:  # score stored reconstructions while the methods run
                         sid, old = to_rescore.pop(0)
-                        new = _rescore(sid, old, ds.scene_path(sid), scoring)
+                        new = _rescore(sid, old, ds.scene_path(sid), scoring, checksums[sid])
                         if new is None:  # the stored reconstruction is unusable: run the method
                             queue(sid)
                         else:
@@ -746,15 +909,16 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
             if bar is not None:
                 bar.close()
 
-    # the summary covers every scene of the split with a result of this run key, not only this call's
+    # the summary covers every scene of the split with a result of this run key on the same scene file,
+    # not only this call's
     stale, not_run = [], []
     for sid in split_ids:
-        if sid in records:
+        if sid in records or sid in dataset_missing:
             continue
         rec = _load_json(mdir / f"{sid}.json")
         if rec is None:
             not_run.append(sid)
-        elif rec.get("run_key") != key:
+        elif rec.get("run_key") != key or rec.get("scene_sha256") != checksums[sid]:
             stale.append(sid)
         else:
             rec["skipped"] = True
@@ -765,6 +929,8 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     summary["split_scenes"] = len(split_ids)
     summary["not_run"] = not_run
     summary["stale"] = stale
+    summary["dataset_missing"] = dataset_missing
+    summary["replaced"] = replaced
     summary["requested"] = ids
     _write_json(mdir / "summary.json", summary)
     return RunResult(summary=summary, summary_path=mdir / "summary.json", method_dir=mdir,
@@ -843,7 +1009,8 @@ def _score(recon: Reconstruction, info: _SceneInfo, sc: _Scoring, npz_src: Path 
         images["mask"] = f"reconstructions/{sid}.mask.png"
     elif mask_path.exists():
         mask_path.unlink()
-    out = {"metrics": values, "metric_errors": errors, "scoring_s": scoring_s,
+    out = {"metrics": values, "metric_errors": errors, "metric_undefined": extra_info.get("undefined", {}),
+           "scoring_s": scoring_s,
            "reconstruction": {**images, "mask_fraction": float(recon.mask.mean()),
                               "has_trajectory": recon.trajectory is not None},
            "alignment_fit": extra_info.get("alignment", {"mode": sc.alignment})}
@@ -852,13 +1019,13 @@ def _score(recon: Reconstruction, info: _SceneInfo, sc: _Scoring, npz_src: Path 
     return out
 
 
-def _rescore(sid: str, old: dict[str, Any], path: Path, sc: _Scoring) -> dict[str, Any] | None:
+def _rescore(sid: str, old: dict[str, Any], path: Path, sc: _Scoring, sha256: str = "") -> dict[str, Any] | None:
     """Score a stored reconstruction again; None when it (or the scene) cannot be read."""
     npz = _stored_npz(sc.mdir, old)
     if npz is None or not path.is_file():
         return None
     try:
-        info = _scene_info(sid, path)
+        info = _scene_info(sid, path, sha256)
         recon = _load_recon(npz).validated(info.pano_shape)
     except Exception:  # a damaged or foreign file: the method runs again
         return None
@@ -915,7 +1082,9 @@ def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, 
     counts = {"total": len(ids), "ok": 0, "error": 0, "timeout": 0, "skipped": 0, "rescored": 0}
     vals: dict[str, list[float]] = {m: [] for m in specs}
     missing: dict[str, int] = {m: 0 for m in specs}
+    n_undefined: dict[str, int] = {m: 0 for m in specs}
     metric_failures: dict[str, dict[str, Any]] = {}
+    metric_undefined: dict[str, dict[str, Any]] = {}
     stage_vals: dict[str, list[float]] = {}
     timing_vals: dict[str, list[float]] = {"setup_s": [], "end_to_end_s": [], "event_io_s": []}
     mem: list[float] = []
@@ -928,8 +1097,9 @@ def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, 
         counts["skipped"] += int(bool(rec.get("skipped")))
         counts["rescored"] += int(bool(rec.get("rescored")) and not rec.get("skipped"))
         tim = rec.get("timings", {}) or {}
-        per_scene[sid] = {"status": status, "metrics": rec.get("metrics", {}),
+        per_scene[sid] = {"status": status, "scene_sha256": rec.get("scene_sha256"), "metrics": rec.get("metrics", {}),
                           "metric_errors": rec.get("metric_errors", {}),
+                          "metric_undefined": rec.get("metric_undefined", {}),
                           "timings": tim, "peak_memory_mb": rec.get("peak_memory_mb"),
                           "reconstruction": rec.get("reconstruction"), "skipped": bool(rec.get("skipped"))}
         if status != "ok":
@@ -940,10 +1110,16 @@ def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, 
         for m, msg in (rec.get("metric_errors") or {}).items():
             entry = metric_failures.setdefault(m, {"n": 0, "scene_id": sid, "message": msg})
             entry["n"] += 1
+        undefined = rec.get("metric_undefined") or {}
+        for m, msg in undefined.items():
+            entry = metric_undefined.setdefault(m, {"n": 0, "scene_id": sid, "message": msg})
+            entry["n"] += 1
         for m in specs:
             v = (rec.get("metrics") or {}).get(m)
             if v is None:
-                if m in (rec.get("metrics") or {}):
+                if m in undefined:
+                    n_undefined[m] += 1
+                elif m in (rec.get("metrics") or {}):
                     missing[m] += 1
             else:
                 vals[m].append(float(v))
@@ -954,13 +1130,14 @@ def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, 
             stage_vals.setdefault(k, []).append(float(v))
         if rec.get("peak_memory_mb") is not None:
             mem.append(float(rec["peak_memory_mb"]))
-    aggregate = {m: {**_stats(vals[m]), "n_failed": missing[m]} for m in specs}
+    aggregate = {m: {**_stats(vals[m]), "n_failed": missing[m], "n_undefined": n_undefined[m]} for m in specs}
     timing = {k: _stats(v) for k, v in timing_vals.items()}
     timing["stages"] = {k: _stats(v) for k, v in sorted(stage_vals.items())}
     timing["peak_memory_mb"] = _stats(mem)
     return {**{k: v for k, v in base.items() if k != "kind"}, "kind": "panoscan.summary",
             "schema_version": SUMMARY_SCHEMA_VERSION, "scenes": ids, "counts": counts,
             "aggregate": aggregate, "timing": timing, "failures": failures, "metric_failures": metric_failures,
+            "metric_undefined": metric_undefined,
             "per_scene": per_scene, "metrics_unavailable": unavailable,
             "run": {"workers": workers, "timeout_s": timeout_s, "threads": threads, "wall_s": wall},
             "plugins": {"method": {"name": base["method"]["name"], "target": ref,

@@ -18,8 +18,8 @@ import numpy as np
 from benchmark.api import Method, Reconstruction, Scene
 
 __all__ = ["FailingMethod", "SlowMethod", "BadShapeMethod", "PeekingMethod", "StagedMethod", "MemoryMethod",
-           "EchoTrajectoryMethod", "TEST_METHODS", "TEST_METRICS", "FLAKY_ENV", "flaky_metric", "register_test_methods",
-           "unregister_test_methods", "make_tiny_dataset", "tiny_events"]
+           "EchoTrajectoryMethod", "TEST_METHODS", "TEST_METRICS", "FLAKY_ENV", "flaky_metric", "undefined_metric",
+           "register_test_methods", "unregister_test_methods", "make_tiny_dataset", "tiny_events"]
 
 
 class FailingMethod(Method):
@@ -180,6 +180,18 @@ def flaky_metric(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = Non
     return float(p[mask].mean() if mask is not None else p.mean())
 
 
+def undefined_metric(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Always NaN with a :class:`MetricWarning` saying why (as BRISQUE without a large enough rectangle)."""
+    import math
+    import warnings
+
+    from benchmark.metrics.full_reference import MetricWarning
+
+    warnings.warn("test-undefined: no region of 10**9 pixels in the mask; the value is NaN", MetricWarning,
+                  stacklevel=2)
+    return math.nan
+
+
 def _metric(name: str, fn: Any, higher: bool, rng: tuple[float, float], kind: str) -> Any:
     from benchmark.metrics.base import Metric
 
@@ -190,10 +202,12 @@ TEST_MAE = _metric("test-mae", mean_abs_error, False, (0.0, 1.0), "full_referenc
 TEST_VALID = _metric("test-valid", masked_fraction, True, (0.0, 1.0), "reference_free")
 TEST_TRAJ = _metric("test-traj", trajectory_length_gap, False, (0.0, 180.0), "trajectory")
 TEST_FLAKY = _metric("test-flaky", flaky_metric, True, (0.0, 1.0), "full_reference")
+TEST_UNDEFINED = _metric("test-undefined", undefined_metric, False, (0.0, 1.0), "full_reference")
 
 #: name -> ``module:attr`` of every test metric.
 TEST_METRICS: dict[str, str] = {"test-mae": f"{__name__}:TEST_MAE", "test-valid": f"{__name__}:TEST_VALID",
-                                "test-traj": f"{__name__}:TEST_TRAJ", "test-flaky": f"{__name__}:TEST_FLAKY"}
+                                "test-traj": f"{__name__}:TEST_TRAJ", "test-flaky": f"{__name__}:TEST_FLAKY",
+                                "test-undefined": f"{__name__}:TEST_UNDEFINED"}
 
 
 def register_test_methods(metrics: bool = True) -> list[str]:
@@ -328,6 +342,7 @@ def make_tiny_dataset(root: str | Any, n_scenes: int = 2, *, seed: int = 0, real
     ground truth, a ``duration_s`` yaw sweep and events from :func:`tiny_events`; the GT mask is the scan's
     coverage. Scenes whose index is in ``val`` are in the ``val`` split, the others in ``test`` (``train``
     is empty). Scenes whose index is in ``real`` are flagged as real captures (root attribute ``real``).
+    ``manifest.json`` lists every scene as ``complete`` with its file's sha256, as ``panoscan generate`` does.
     The root attributes mimic ``panoscan generate``'s (scan parameters, simulator parameters, generation
     config, source metadata), so tests can check what a method may see of them.
     """
@@ -367,7 +382,11 @@ def make_tiny_dataset(root: str | Any, n_scenes: int = 2, *, seed: int = 0, real
         splits[split].append(sid)
     for split, ids in splits.items():
         (root / "splits" / f"{split}.txt").write_text("".join(f"{i}\n" for i in ids))
+    from panoscan.format import file_sha256
+
+    scenes = {i: {"scene_id": i, "split": k, "status": "complete", "file": f"scenes/{i}.h5",
+                  "sha256": file_sha256(root / "scenes" / f"{i}.h5")} for k, v in splits.items() for i in v}
     (root / "manifest.json").write_text(json.dumps(
-        {"schema_version": 1, "name": name, "seed": seed, "counts": {k: len(v) for k, v in splits.items()},
-         "scenes": {i: {"split": k} for k, v in splits.items() for i in v}}, indent=2))
+        {"schema_version": 1, "name": name, "seed": seed, "config_hash": f"tiny-{seed}-{n_scenes}",
+         "counts": {k: len(v) for k, v in splits.items()}, "scenes": dict(sorted(scenes.items()))}, indent=2))
     return root

@@ -8,6 +8,12 @@ beneath. The crop is the window of the ground truth (else the event image) with 
 inside the scanned region. A method's image is shown only for scenes its run reconstructed (status ``ok``
 in its summary); a failed, timed-out or absent scene gets a placeholder saying so, never an older file.
 Each (dataset, split, alignment) group has its own section, tables and grid.
+
+The ground truth comes from ``data_dir`` when given, else from the results' ``_scenes/<id>/gt.png``; either
+is used only when it is of the scene file the runs scored: ``data_dir``'s scene checksums (its manifest's,
+else the files') must match those the results record (for results without checksums, schema 2, the
+dataset's name must match), or :func:`render_html` raises; a stored ``gt.png`` made from another scene file
+(its ``scene.json``) is not shown. Unknown ``scenes`` ids raise, with the ids the runs have.
 """
 
 from __future__ import annotations
@@ -21,9 +27,9 @@ import numpy as np
 
 from leaderboard.results import Run
 from leaderboard.tables import Cell, Table, _header_text, _num, build_tables
-from panoscan.errors import PanoScanError
+from panoscan.errors import PanoScanError, UnknownNameError, did_you_mean
 
-__all__ = ["render_html", "choose_crop", "DEFAULT_GRID_SCENES"]
+__all__ = ["render_html", "choose_crop", "check_scenes", "check_data_dir", "DEFAULT_GRID_SCENES"]
 
 DEFAULT_GRID_SCENES = 3
 
@@ -109,7 +115,7 @@ def table_id(t: Table) -> str:
 
 
 def _cell_html(c: Cell) -> str:
-    text = html.escape(_num(c, " ± ")) + (" &dagger;" if c.mark else "")
+    text = html.escape(_num(c, " ± ")) + (" &dagger;" if c.mark else "") + (" &Dagger;" if c.partial else "")
     attrs = ""
     if c.value is not None:
         attrs += f' data-v="{c.value!r}"'
@@ -201,7 +207,20 @@ def _boxed(img: np.ndarray, crop: tuple[int, int, int, int]) -> tuple[np.ndarray
     return rgb, np.repeat(np.repeat(patch, zoom, axis=0), zoom, axis=1)
 
 
-def _gt_image(run: Run, scene_id: str, data_dir: Path | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+def _stored_gt_matches(runs: list[Run], scene_id: str) -> bool:
+    """Whether ``_scenes/<id>/gt.png`` was made from the scene file the runs scored (unknown: assumed so)."""
+    import json
+
+    try:
+        made_from = json.loads((runs[0].scenes_dir / scene_id / "scene.json").read_text()).get("scene_sha256")
+    except (OSError, ValueError, AttributeError):
+        made_from = None
+    scored = {r.scene_sha256(scene_id) for r in runs} - {None}
+    return not made_from or not scored or made_from in scored
+
+
+def _gt_image(runs: list[Run], scene_id: str, data_dir: Path | None
+              ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """(GT luma uint8, GT mask) from the dataset when given, else from the results' _scenes/ folder."""
     if data_dir is not None:
         path = Path(data_dir) / "scenes" / f"{scene_id}.h5"
@@ -214,7 +233,9 @@ def _gt_image(run: Run, scene_id: str, data_dir: Path | None) -> tuple[np.ndarra
                     return to_u8(np.asarray(f.gt_luma)), np.asarray(f.gt_mask).astype(bool)
             except Exception:  # a grid image is optional: fall back to the stored one
                 pass
-    return _read_png(run.scenes_dir / scene_id / "gt.png"), None
+    if not _stored_gt_matches(runs, scene_id):
+        return None, None  # made from another scene file (a regenerated dataset): not this run's truth
+    return _read_png(runs[0].scenes_dir / scene_id / "gt.png"), None
 
 
 def _caption(run: Run, scene_id: str) -> str:
@@ -248,6 +269,9 @@ def _grid_html(runs: list[Run], scenes: list[str] | None, data_dir: Path | None,
     gid = "-".join(_slug(x) for x in runs[0].group)
     if scenes:
         chosen = [s for s in scenes if any(s in r.per_scene for r in runs)]
+        if not chosen:
+            return (f"<p class=\"meta\">None of the chosen scenes ({html.escape(', '.join(scenes))}) is in the runs "
+                    f"of {html.escape(ds)}/{html.escape(runs[0].split)}.</p>")
     else:
         order: list[str] = []
         for r in runs:
@@ -259,7 +283,7 @@ def _grid_html(runs: list[Run], scenes: list[str] | None, data_dir: Path | None,
         f"<th>{html.escape(r.label)}{' &dagger;' if r.uses_gt_poses else ''}</th>" for r in runs) + "</tr>"
     rows = []
     for sid in chosen:
-        gt, gt_mask = _gt_image(runs[0], sid, data_dir)
+        gt, gt_mask = _gt_image(runs, sid, data_dir)
         events = _read_png(runs[0].scenes_dir / sid / "events.png")
         recons = [_read_png(r.image(sid)) for r in runs]
         ref = gt if gt is not None else events if events is not None else next(
@@ -302,6 +326,79 @@ def _meta_html(runs: list[Run]) -> str:
     return "<ul class=\"meta\">" + "".join(items) + "</ul>"
 
 
+def check_scenes(runs: list[Run], scenes: list[str]) -> None:
+    """Refuse grid scene ids that no run has.
+
+    Raises:
+        UnknownNameError: naming the unknown id and the ids the runs have.
+    """
+    known: list[str] = []
+    for r in runs:
+        known += [s for s in r.scenes if s not in known]
+    for sid in scenes:
+        if sid not in known:
+            shown = ", ".join(known[:10]) + (f", ... ({len(known)} in all)" if len(known) > 10 else "")
+            raise UnknownNameError(f"scene {sid!r} is in none of the runs{did_you_mean(sid, known)} (their "
+                                   f"scenes: {shown or 'none'})")
+
+
+def _dataset_checksums(data_dir: Path, scene_ids: list[str]) -> tuple[str, dict[str, str | None]]:
+    """(the dataset's name, scene id -> sha256 of its file or None when absent) of a dataset folder."""
+    from benchmark.harness import open_dataset, scene_checksums
+
+    ds = open_dataset(data_dir)
+    present = [sid for sid in scene_ids if ds.scene_path(sid).is_file()]
+    sums: dict[str, str | None] = dict.fromkeys(scene_ids)
+    sums.update(scene_checksums(ds, present))
+    return ds.name, sums
+
+
+def check_data_dir(runs: list[Run], data_dir: str | Path, scenes: list[str]) -> list[tuple[str, str, str]]:
+    """The groups whose ground truth ``data_dir`` holds, after checking it against what the runs scored.
+
+    A group uses the folder when it is of the same dataset (same name) or holds the very scene files the
+    runs scored (a renamed copy); a same-named folder whose scene files differ from the recorded checksums
+    is refused, as is a folder that matches no group.
+
+    Args:
+        runs: the loaded runs.
+        data_dir: the dataset folder given for ground-truth images.
+        scenes: the grid's scene ids (all of the runs' scenes when empty).
+
+    Raises:
+        PanoScanError: the folder is not a dataset, lacks a grid scene, or is not the dataset of the results.
+    """
+    ids: list[str] = []
+    for r in runs:
+        ids += [s for s in (scenes or r.scenes) if s in r.per_scene and s not in ids]
+    name, sums = _dataset_checksums(Path(data_dir), ids)
+    used: list[tuple[str, str, str]] = []
+    for key in sorted({r.group for r in runs}):
+        group = [r for r in runs if r.group == key]
+        recorded = [(r, sid, r.scene_sha256(sid)) for r in group for sid in ids if sid in r.per_scene]
+        checked = [(r, sid, sha) for r, sid, sha in recorded if sha is not None]
+        same_files = bool(checked) and all(sums.get(sid) == sha for _, sid, sha in checked)
+        if key[0] != name and not same_files:
+            continue  # another dataset's group: its stored images are used
+        for r, sid, sha in recorded:
+            if sums.get(sid) is None:
+                raise PanoScanError(f"--data {data_dir}: scene {sid!r} of the results ({r.label}, {r.dataset}/"
+                                    f"{r.split}) is not in that dataset (no complete scene file)")
+            if sha is not None and sums[sid] != sha:
+                raise PanoScanError(f"--data {data_dir} does not match the results: run {r.label!r} scored scene "
+                                    f"{sid!r} from a file with sha256 {sha[:12]}..., {data_dir} has "
+                                    f"{str(sums[sid])[:12]}... (another dataset of the name {name!r}, or "
+                                    "regenerated since): give the dataset the results were made on, or rerun "
+                                    "`panoscan bench` on this one")
+        used.append(key)
+    if not used:
+        have = ", ".join(sorted({r.dataset for r in runs}))
+        raise PanoScanError(f"--data {data_dir} is dataset {name!r}, which matches none of the results (their "
+                            f"datasets: {have}; scene checksums differ or are not recorded): give the dataset "
+                            "the results were made on")
+    return used
+
+
 def render_html(runs: list[Run], scenes: list[str] | None = None, data_dir: str | Path | None = None,
                 grid_scenes: int = DEFAULT_GRID_SCENES, title: str = "PanoScan leaderboard") -> str:
     """The whole page as a string.
@@ -309,12 +406,20 @@ def render_html(runs: list[Run], scenes: list[str] | None = None, data_dir: str 
     Args:
         runs: the loaded runs (any number of datasets).
         scenes: scene ids of the qualitative grid (default: the first ``grid_scenes`` with images).
-        data_dir: the dataset folder, for ground-truth images and masks (else the harness's stored gt.png).
+        data_dir: the dataset folder, for ground-truth images and masks (else the harness's stored gt.png);
+            checked against the scene checksums the results record (:func:`check_data_dir`).
         grid_scenes: how many scenes the grid shows by default.
         title: the page title.
+
+    Raises:
+        PanoScanError: no runs; ``data_dir`` is not the dataset the results were made on.
+        UnknownNameError: a ``scenes`` id that no run has.
     """
     if not runs:
         raise PanoScanError("no results to show")
+    if scenes:
+        check_scenes(runs, scenes)
+    data_groups = check_data_dir(runs, data_dir, list(scenes or [])) if data_dir else []
     tables = build_tables(runs)
     body = [f"<h1>{html.escape(title)}</h1>"]
     for key in sorted({r.group for r in runs}):
@@ -322,7 +427,8 @@ def render_html(runs: list[Run], scenes: list[str] | None = None, data_dir: str 
         ds, split, alignment = key
         body.append(f"<h2>{html.escape(ds)}: split {html.escape(split)}, alignment {html.escape(alignment)}</h2>")
         body += [_table_html(t) for t in tables if (t.dataset, t.split, t.alignment) == key]
-        body.append(_grid_html(group, scenes, Path(data_dir) if data_dir else None, grid_scenes))
+        body.append(_grid_html(group, scenes, Path(data_dir) if data_dir and key in data_groups else None,
+                               grid_scenes))
         body.append("<h3>Runs</h3>" + _meta_html(group))
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{html.escape(title)}</title><style>{_CSS}</style></head>\n<body>\n"

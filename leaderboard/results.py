@@ -1,7 +1,9 @@
 """Reading result files: ``summary.json`` of each run and, where they add detail, the per-scene JSONs.
 
 The leaderboard imports no metric code: everything it needs (each metric's kind, direction, range and
-unit, whether a method used ground-truth poses) is recorded in the summaries by the harness.
+unit, whether a method used ground-truth poses, the split's scenes, the sha256 of each scene file scored)
+is recorded in the summaries by the harness. Runs of one (dataset, split, alignment) that scored different
+files for the same scene (the dataset was regenerated between them) are refused: they cannot share a table.
 """
 
 from __future__ import annotations
@@ -13,10 +15,11 @@ from typing import Any
 
 from panoscan.errors import PanoScanError
 
-__all__ = ["Run", "load_runs", "SUPPORTED_SCHEMA"]
+__all__ = ["Run", "load_runs", "check_same_scene_files", "SUPPORTED_SCHEMA"]
 
-#: The newest summary schema this leaderboard reads (2: RESULTS/<dataset>/<split>/<label>/).
-SUPPORTED_SCHEMA = 2
+#: The newest summary schema this leaderboard reads (2: RESULTS/<dataset>/<split>/<label>/; 3: scene
+#: checksums, the dataset's identity, undefined metrics and the scenes missing from the dataset recorded).
+SUPPORTED_SCHEMA = 3
 
 
 @dataclass
@@ -56,6 +59,28 @@ class Run:
     def uses_gt_poses(self) -> bool:
         """Whether the method read ground-truth poses (its rows are marked)."""
         return bool(self.method.get("uses_gt_poses", False))
+
+    @property
+    def split_ids(self) -> list[str]:
+        """Every scene of the split as the run saw it: scored, never run, stale or missing from the dataset.
+
+        Summaries before ``split_scenes`` was recorded say only which scenes they scored.
+        """
+        s = self.summary
+        ids = list(self.scenes)
+        for key in ("not_run", "stale", "dataset_missing"):
+            ids += [str(i) for i in (s.get(key) or []) if str(i) not in ids]
+        return ids
+
+    @property
+    def dataset_missing(self) -> list[str]:
+        """Scenes of the split that were not complete in the dataset when the run was made."""
+        return [str(i) for i in (self.summary.get("dataset_missing") or [])]
+
+    def scene_sha256(self, scene_id: str) -> str | None:
+        """The sha256 of the scene file the run scored (None for results that record none: schema 2)."""
+        v = (self.per_scene.get(scene_id) or {}).get("scene_sha256")
+        return str(v) if v else None
 
     def status_counts(self) -> dict[str, int]:
         """Scenes per status (ok, error, timeout)."""
@@ -159,4 +184,31 @@ def load_runs(paths: list[str | Path] | tuple[str | Path, ...]) -> list[Run]:
                 raise PanoScanError(f"two runs of {run.label!r} on {run.dataset!r}, split {run.split!r}, alignment "
                                     f"{run.alignment!r}: {runs[key].dir} and {run.dir} (give one of them)")
             runs[key] = run
-    return sorted(runs.values(), key=lambda r: (*r.group, r.label))
+    out = sorted(runs.values(), key=lambda r: (*r.group, r.label))
+    check_same_scene_files(out)
+    return out
+
+
+def check_same_scene_files(runs: list[Run]) -> None:
+    """Refuse runs of one (dataset, split, alignment) that scored different files for the same scene.
+
+    Raises:
+        PanoScanError: naming both runs, the scene and the two checksums.
+    """
+    seen: dict[tuple[str, str, str, str], tuple[str, Run]] = {}
+    for run in runs:
+        for sid in run.per_scene:
+            sha = run.scene_sha256(sid)
+            if sha is None:
+                continue
+            key = (*run.group, sid)
+            if key not in seen:
+                seen[key] = (sha, run)
+            elif seen[key][0] != sha:
+                other = seen[key][1]
+                raise PanoScanError(
+                    f"runs {other.label!r} ({other.dir}) and {run.label!r} ({run.dir}) of {run.dataset!r}, split "
+                    f"{run.split!r} scored different files for scene {sid!r} (sha256 {seen[key][0][:12]}... and "
+                    f"{sha[:12]}...): the dataset was regenerated or replaced between them, so they cannot share "
+                    "a table; rerun `panoscan bench` for the older run on the current dataset, or keep their "
+                    "results in separate folders")

@@ -9,8 +9,12 @@ hash and date of the runs):
   higher-is-better metrics first, then lower-is-better ones, each group in registry order. Each cell is the
   mean ± standard deviation (population, ddof 0) over the scenes the method reconstructed; the best mean
   of each column is marked by the metric's recorded direction (``higher_is_better``); methods that read
-  ground-truth poses carry a dagger; every row counts its failed and timed-out scenes, which are never
-  averaged in;
+  ground-truth poses carry a dagger; every row counts its reconstructed scenes against the split's scene
+  count (``2/5``) and its failed and timed-out scenes, which are never averaged in. A run that does not
+  cover every scene of the split (a ``--scenes`` run, or ``--complete-only`` on an incomplete dataset) is
+  *partial*: its row is flagged with a double dagger and never marked best, since its means are over
+  another subset of scenes; the footnote says how many scenes it lacks and why. Footnotes list the real
+  metric errors and the undefined values (NaN with a recorded reason) per method, with their counts;
 - ``timing`` (Table 3): the mean time of each stage the methods report, set-up, event reading,
   end-to-end time (event loading to final panorama), peak memory of the method's process;
 - per scene: a long CSV, one row per method x scene with every metric, the timings and the error.
@@ -29,6 +33,7 @@ from leaderboard.results import Run
 from panoscan.errors import PanoScanError, unknown_name
 
 __all__ = ["Cell", "Column", "Table", "metric_table", "timing_table", "build_tables", "per_scene_rows",
+           "group_split", "is_partial",
            "to_markdown", "to_latex", "to_csv", "per_scene_csv", "render", "FORMATS", "KIND_TITLES",
            "provenance_line"]
 
@@ -65,6 +70,7 @@ class Cell:
     text: str | None = None
     best: bool = False
     mark: bool = False  # the dagger of methods that use ground-truth poses
+    partial: bool = False  # the double dagger of runs that do not cover the split (never marked best)
 
     @property
     def sort_value(self) -> float | None:
@@ -132,25 +138,98 @@ def _stats(values: list[float]) -> tuple[float | None, float | None]:
 
 
 def _mark_best(rows: list[list[Cell]], col: int, higher: bool) -> None:
-    vals = [r[col].value for r in rows if r[col].value is not None]
+    """Mark the best value of a column among the rows of runs that cover the split (not partial ones)."""
+    ranked = [r for r in rows if not r[0].partial]
+    vals = [r[col].value for r in ranked if r[col].value is not None]
     if not vals:
         return
     best = max(vals) if higher else min(vals)
-    for r in rows:
+    for r in ranked:
         v = r[col].value
         if v is not None and abs(v - best) <= 1e-12 * max(1.0, abs(best)):
             r[col].best = True
 
 
-def _method_cell(run: Run) -> Cell:
-    return Cell(text=run.label, mark=run.uses_gt_poses)
+def group_split(runs: list[Run]) -> list[str]:
+    """The split's scenes for runs of one group: every scene any of them saw in the split, in order."""
+    ids: list[str] = []
+    for run in runs:
+        ids += [sid for sid in run.split_ids if sid not in ids]
+    return ids
 
 
-def _count_cells(run: Run) -> list[Cell]:
+def is_partial(run: Run, split_ids: list[str]) -> bool:
+    """Whether the run lacks a result (ok, failed or timed out) for some scene of the split."""
+    return any(sid not in run.per_scene for sid in split_ids)
+
+
+def _method_cell(run: Run, split_ids: list[str]) -> Cell:
+    return Cell(text=run.label, mark=run.uses_gt_poses, partial=is_partial(run, split_ids))
+
+
+def _ok_cell(run: Run, split_ids: list[str]) -> Cell:
+    ok = run.status_counts()["ok"]
+    return Cell(value=float(ok), text=f"{ok}/{len(split_ids)}", decimals=0)
+
+
+def _count_cells(run: Run, split_ids: list[str]) -> list[Cell]:
     c = run.status_counts()
-    total = len(run.per_scene)
-    return [Cell(value=float(c["ok"]), text=f"{c['ok']}/{total}", decimals=0),
-            Cell(value=float(c["error"]), decimals=0), Cell(value=float(c["timeout"]), decimals=0)]
+    return [_ok_cell(run, split_ids), Cell(value=float(c["error"]), decimals=0),
+            Cell(value=float(c["timeout"]), decimals=0)]
+
+
+def _partial_note(runs: list[Run], split_ids: list[str]) -> list[str]:
+    """The footnote of runs that do not cover the split: how many scenes each lacks, and why."""
+    parts = []
+    for run in runs:
+        lacking = [sid for sid in split_ids if sid not in run.per_scene]
+        if not lacking:
+            continue
+        gone = set(run.dataset_missing)
+        stale = set(str(i) for i in (run.summary.get("stale") or []))
+        n_gone = sum(sid in gone for sid in lacking)
+        n_stale = sum(sid in stale for sid in lacking)
+        n_never = len(lacking) - n_gone - n_stale
+        why = [f"{n_never} never run (bench the whole split)"] if n_never else []
+        why += [f"{n_stale} with results of another configuration or scene file"] if n_stale else []
+        why += [f"{n_gone} missing from the dataset (finish it with panoscan generate)"] if n_gone else []
+        parts.append(f"{run.label}: {len(split_ids) - len(lacking)} of {len(split_ids)} scenes ({', '.join(why)})")
+    if not parts:
+        return []
+    return [f"‡ partial run, not ranked (never marked best): it covers only some of the split's {len(split_ids)} "
+            "scenes, so its means are over another subset (a result on every scene of the split ranks it): "
+            + "; ".join(parts)]
+
+
+def _metric_notes(runs: list[Run], names: list[str]) -> list[str]:
+    """Footnotes of metric errors and undefined values (NaN with a reason), per run and metric, with counts."""
+    errors, undefined = [], []
+    for run in runs:
+        ok_recs = [rec for rec in run.per_scene.values() if rec.get("status") == "ok"]
+        for n in names:
+            n_err = n_und = 0
+            reason = ""
+            for rec in ok_recs:
+                und = rec.get("metric_undefined") or {}
+                metrics = rec.get("metrics") or {}
+                if n in und:
+                    n_und += 1
+                    reason = reason or str(und[n]).splitlines()[0][:160]
+                elif n in (rec.get("metric_errors") or {}) or (
+                        "metric_errors" not in rec and n in metrics and metrics[n] is None):
+                    n_err += 1
+            if n_err:
+                errors.append(f"{run.label}: {n} on {n_err} of {len(ok_recs)} reconstructed scenes")
+            if n_und:
+                undefined.append(f"{run.label}: {n} on {n_und} of {len(ok_recs)} reconstructed scenes ({reason})")
+    out = []
+    if errors:
+        out.append("metric failed on some scenes (a metric error, recorded per scene; not averaged in): "
+                   + "; ".join(errors))
+    if undefined:
+        out.append("metric undefined on some scenes (NaN with its reason, recorded per scene; a result, not "
+                   "averaged in): " + "; ".join(undefined))
+    return out
 
 
 _COUNT_COLUMNS = [Column("scenes ok"), Column("failed"), Column("timed out")]
@@ -185,29 +264,29 @@ def metric_table(runs: list[Run], kind: str) -> Table | None:
         columns.append(Column(n.upper(), unit=spec.get("unit", ""),
                               better="up" if spec.get("higher_is_better") else "down"))
     columns += _COUNT_COLUMNS
+    split_ids = group_split(runs)
     rows = []
-    partial = []
     for run in runs:
-        row = [_method_cell(run)]
-        ok = run.status_counts()["ok"]
+        row = [_method_cell(run, split_ids)]
         for n in names:
-            vals = run.values(n)
-            mean, std = _stats(vals)
+            mean, std = _stats(run.values(n))
             row.append(Cell(value=mean, std=std))
-            if 0 < len(vals) < ok or (ok and not vals):
-                partial.append(f"{run.label}: {n} on {len(vals)} of {ok} reconstructed scenes")
-        rows.append(row + _count_cells(run))
+        rows.append(row + _count_cells(run, split_ids))
     for i, n in enumerate(names, start=1):
         dec = _decimals([r[i].value for r in rows])
         for r in rows:
             r[i].decimals = dec
         _mark_best(rows, i, bool(specs[n].get("higher_is_better")))
-    notes = ["mean ± std over the scenes each method reconstructed; best in each column marked by the "
+    notes = [f"mean ± std over the scenes each method reconstructed; scenes ok counted against the split's "
+             f"{len(split_ids)} scene{'s' if len(split_ids) != 1 else ''}; best in each column (among the runs that cover the split) marked by the "
              "metric's direction (↑ higher is better, ↓ lower is better)"]
     if any(r.uses_gt_poses for r in runs):
         notes.append("† uses ground-truth poses")
-    if partial:
-        notes.append("metric missing on some scenes (a metric error, recorded per scene): " + "; ".join(partial))
+    notes += _partial_note(runs, split_ids)
+    if any(r[i].value is None for r in rows for i in range(1, len(names) + 1)):
+        notes.append("–: no value (the metric was not requested for that run, does not apply to its scenes, "
+                     "or failed or was undefined on all of them)")
+    notes += _metric_notes(runs, names)
     notes += _failure_notes(runs)
     prov = provenance_line(runs)
     return Table(key=kind, title=KIND_TITLES.get(kind, kind), dataset=ds, columns=columns, rows=rows,
@@ -258,17 +337,17 @@ def timing_table(runs: list[Run]) -> Table | None:
     columns += [Column(s, "s", "down") for s in stages]
     columns += [Column("event I/O", "s", "down"), Column("end-to-end", "s", "down"),
                 Column("peak memory", "MiB", "down"), Column("scenes ok")]
+    split_ids = group_split(runs)
     rows = []
     for run in runs:
-        row = [_method_cell(run)]
+        row = [_method_cell(run, split_ids)]
         for key, stage in [("setup_s", False)] + [(s, True) for s in stages] + [("event_io_s", False),
                                                                               ("end_to_end_s", False)]:
             mean, std = _stats(_timing_values(run, key, stage))
             row.append(Cell(value=mean, std=std, decimals=None))
         mem = _memory_values(run)
         row.append(Cell(value=max(mem) if mem else None, decimals=0))
-        c = run.status_counts()
-        row.append(Cell(value=float(c["ok"]), text=f"{c['ok']}/{len(run.per_scene)}", decimals=0))
+        row.append(_ok_cell(run, split_ids))
         rows.append(row)
     n = len(columns)
     _mark_best(rows, n - 3, higher=False)
@@ -279,6 +358,7 @@ def timing_table(runs: list[Run]) -> Table | None:
              "recorded in each summary"]
     if any(r.uses_gt_poses for r in runs):
         notes.append("† uses ground-truth poses")
+    notes += _partial_note(runs, split_ids)
     prov = provenance_line(runs)
     return Table(key="timing", title="Run time and memory", dataset=ds, columns=columns, rows=rows,
                  notes=notes + [prov], split=split, alignment=alignment, provenance=prov)
@@ -386,7 +466,7 @@ def to_markdown(tables: list[Table]) -> str:
         for row in t.rows:
             cells = []
             for c in row:
-                s = _num(c, " ± ").replace("|", "\\|") + (" †" if c.mark else "")
+                s = _num(c, " ± ").replace("|", "\\|") + (" †" if c.mark else "") + (" ‡" if c.partial else "")
                 cells.append(f"**{s}**" if c.best else s)
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
@@ -397,7 +477,7 @@ def to_markdown(tables: list[Table]) -> str:
 
 _TEX = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
         "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "±": r"$\pm$", "†": r"$^\dagger$",
-        "↑": r"$\uparrow$", "↓": r"$\downarrow$", "–": "--"}
+        "‡": r"$^\ddagger$", "↑": r"$\uparrow$", "↓": r"$\downarrow$", "–": "--"}
 
 
 def _tex(s: str) -> str:
@@ -417,7 +497,7 @@ def to_latex(tables: list[Table]) -> str:
         for row in t.rows:
             cells = []
             for c in row:
-                s = _tex(_num(c, " ± ")) + (r"$^\dagger$" if c.mark else "")
+                s = _tex(_num(c, " ± ")) + (r"$^\dagger$" if c.mark else "") + (r"$^\ddagger$" if c.partial else "")
                 cells.append(rf"\textbf{{{s}}}" if c.best else s)
             lines.append(" & ".join(cells) + r" \\")
         lines += [r"\bottomrule", r"\end{tabular}"]
@@ -442,7 +522,7 @@ def to_csv(table: Table) -> str:
         best = []
         for col, c in zip(table.columns, row):
             if not col.numeric:
-                out.append(c.text + (" †" if c.mark else ""))
+                out.append(c.text + (" †" if c.mark else "") + (" ‡" if c.partial else ""))
             elif col.better:
                 out += ["" if c.value is None else repr(c.value), "" if c.std is None else repr(c.std)]
             else:

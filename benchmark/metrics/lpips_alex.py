@@ -12,13 +12,23 @@ Weights (``panoscan weights install lpips``): the ImageNet AlexNet backbone from
 and the v0.1 linear layers from the lpips 0.1.4 wheel (``lpips/weights/v0.1/alex.pth``), both sha256-checked.
 
 Luma (H x W) inputs are repeated to three channels. **How the mask enters**: a CNN's receptive fields
-(up to 195 pixels for conv5) cannot be kept inside a mask, so, when a mask excludes pixels, both images get
-the same value outside the mask (the masked mean of ``gt``, per channel) before the network sees them:
-what a method writes outside its validity mask then cannot change its score, and both images carry the same
-content there. The per-pixel distance map (each layer's weighted squared difference, upsampled bilinearly
-to the image size, ``align_corners=False``, as the reference's ``spatial=True``, summed over layers) is
-averaged over the mask. Without a mask (or with a full one) the value is the reference's: the sum of
-each layer's spatial mean.
+(up to 195 pixels for conv5) cannot be kept inside a mask, so, when a mask excludes pixels, each image is
+extended outside the mask by its own nearest pixel inside it (``scipy.ndimage.distance_transform_edt``'s
+nearest-pixel indices, the same for both images) before the network sees them: what a method writes
+outside its validity mask cannot change its score, and neither image gets an edge at the mask's border
+that it does not have inside. (An earlier fill, both images set to ``gt``'s masked mean outside the mask,
+did make one: any prediction whose level differed from the fill got a step at the border that LPIPS
+rewarded as structure, so a flat image at the ground truth's mean scored 0.79 against 0.26 for one 0.1
+darker on a 5 %-coverage scene, where unmasked LPIPS gives 0.83 and 0.78.) The per-pixel distance map (each
+layer's weighted squared difference, upsampled bilinearly to the image size, ``align_corners=False``, as
+the reference's ``spatial=True``, summed over layers) is averaged over the mask. Without a mask (or with a
+full one) the value is the reference's: the sum of each layer's spatial mean.
+
+LPIPS itself scores flat (constant) images badly against any textured reference, whatever their level
+(0.62-0.87 unmasked on four tiny and quick scenes, against 0.32-0.54 for a Gaussian blur of sigma 2):
+AlexNet's unit-normalised features of a flat image do not resemble those of texture. A constant or
+nearly constant reconstruction is therefore ranked by LPIPS below a blurry one, and its level hardly
+matters; that is the metric, not the mask.
 
 Nothing sets torch's threads or device at import; ``device`` (default CPU) picks where it runs.
 """
@@ -177,7 +187,9 @@ def lpips_map(pred: np.ndarray, gt: np.ndarray, *, device: str = "cpu") -> np.nd
 def lpips(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None, *, device: str = "cpu") -> float:
     """LPIPS v0.1 AlexNet distance (0 = identical); masked: mean of the distance map over the mask.
 
-    Outside a partial mask both images are set to ``gt``'s masked mean first (see the module docstring).
+    Outside a partial mask each image is first extended by its own nearest pixel inside the mask (see the
+    module docstring), so no edge appears at the mask's border. LPIPS scores flat images badly against
+    texture whatever their level (a property of its normalised features).
 
     Args:
         pred: H x W luma (repeated to RGB) or H x W x 3 RGB in [0, 1], at least 32 x 32.
@@ -194,9 +206,10 @@ def lpips(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None, *, d
     net = _net(device)
     if m is None or m.all():
         return float(sum(float(x.double().mean()) for x in _layer_maps(p, g, net)))
-    fill = g[m].mean(axis=0)  # a scalar for luma, one value per channel for RGB
-    p = np.where(m[..., None] if p.ndim == 3 else m, p, fill)
-    g = np.where(m[..., None] if g.ndim == 3 else m, g, fill)
+    from scipy import ndimage
+
+    rows, cols = ndimage.distance_transform_edt(~m, return_distances=False, return_indices=True)
+    p, g = p[rows, cols], g[rows, cols]  # each image extended by its own nearest pixel inside the mask
     dmap = _upsampled_sum(_layer_maps(p, g, net), p.shape[:2])
     return float(dmap[m].mean())
 

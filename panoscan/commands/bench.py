@@ -5,19 +5,27 @@ with every applicable registered metric and written to RESULTS/<dataset>/<split>
 (label: the method's name, +@<alignment> unless the alignment is none), with its full-precision
 reconstruction in reconstructions/<scene_id>.npz and a summary.json covering every scene of the split
 scored with this configuration (a --scenes run adds to it). A rerun skips scenes already scored with the
-same method, configuration, alignment and metric set; a scene whose metric failed (or scored with another
-alignment or metric set) is scored again from its stored reconstruction without running the method.
+same method, configuration, alignment and metric set on the same scene file (its sha256 from the dataset's
+manifest.json is recorded in every result: a regenerated or different dataset of the same name is run
+afresh); a scene whose metric failed (or scored with another alignment or metric set) is scored again from
+its stored reconstruction without running the method. A metric that is undefined on a scene (NaN with its
+reason, e.g. BRISQUE without a 64 x 64 valid rectangle) is a result: listed, not averaged, not rescored.
 --rescore scores every stored reconstruction again; --force runs the method on every scene again.
+
+A dataset whose split lists scenes that are not complete (an interrupted `panoscan generate`) is refused
+with the number missing; finish it by rerunning generate, or pass --complete-only to bench the complete
+scenes (the others are listed as missing from the dataset, not as failures of the method, and the
+leaderboard flags the run as partial).
 
 Exit status: 0 when the run completed, even if some scenes failed: a benchmark run's product is its
 result files, and failures and time-outs are recorded there and listed at the end on stderr (also with
 --quiet and --json), with the first error of each failing metric. With --strict, any failed scene makes the
 exit status 3. Bad arguments (unknown method, metric or scene, a folder that is not a dataset, an empty
-split) exit with 1.
+split, an incomplete dataset without --complete-only, --workers or --threads below 1) exit with 1.
 
 Examples:
   panoscan bench --method accumulate --data demo-output/dataset
-  panoscan bench --method gray --data DIR --split val --scenes s0001 s0002 --workers 2 --timeout 600
+  panoscan bench --method gray --data DIR --split val --scenes scene_000001 scene_000002 --workers 2 --timeout 600
   panoscan bench --method accumulate --data DIR --method-arg percentile=98 --label accumulate-p98
 """
 
@@ -54,10 +62,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "reference-free metric computes it on synthetic scenes too")
     p.add_argument("--label", default=None, help="results folder / leaderboard row name (default: method)")
     p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="thread count (OMP/MKL/Numba) of each scene's process")
+                   help="thread count (OMP/MKL/Numba), >= 1, of each scene's process (default: the libraries')")
     p.add_argument("--rescore", action="store_true",
                    help="score every stored reconstruction again without running the method")
     p.add_argument("--force", action="store_true", help="run the method on every scene again")
+    p.add_argument("--complete-only", action="store_true",
+                   help="on an incomplete dataset (interrupted generate), bench only its complete scenes "
+                        "instead of refusing")
     p.add_argument("--strict", action="store_true", help=f"exit {EXIT_FAILURES} when any scene failed")
 
 
@@ -79,31 +90,42 @@ def run(args: argparse.Namespace) -> int:
                            method_args=parse_overrides(args.method_arg), workers=args.workers,
                            timeout_s=args.timeout, out_dir=args.out, metrics=args.metrics,
                            alignment=args.alignment, label=args.label, threads=args.threads,
-                           progress=not (args.quiet or args.json), rescore=args.rescore, force=args.force)
+                           progress=not (args.quiet or args.json), rescore=args.rescore, force=args.force,
+                           complete_only=args.complete_only)
     s = result.summary
     c = s["counts"]
     rows, not_applicable = [], []
     for name, agg in s["aggregate"].items():
         spec = s["metric_specs"][name]
-        if agg["n"] == 0 and agg["n_failed"] == 0:
+        if agg["n"] == 0 and agg["n_failed"] == 0 and not agg.get("n_undefined"):
             not_applicable.append(name)
             continue
         arrow = "higher" if spec["higher_is_better"] else "lower"
         rows.append([name, _fmt(agg["mean"]), _fmt(agg["std"]), str(agg["n"]), str(agg["n_failed"]),
-                     f"{arrow} is better", spec["kind"]])
+                     str(agg.get("n_undefined", 0)), f"{arrow} is better", spec["kind"]])
     tim = s["timing"]
     text = [f"{s['label']} on {s['dataset']}/{s['split']} (alignment {s['alignment']}): {c['ok']}/{c['total']} "
             f"scenes ok, {c['error']} failed, {c['timeout']} timed out, {c['skipped']} skipped (already scored), "
             f"{c.get('rescored', 0)} scored again from stored reconstructions"]
-    if s.get("not_run") or s.get("stale"):
+    if s.get("replaced"):
+        text.append(f"run afresh: {len(s['replaced'])} scenes whose stored results were made from another "
+                    "scene file (a regenerated or different dataset of this name, or results of an older panoscan)")
+    if s.get("not_run") or s.get("stale") or s.get("dataset_missing"):
         text.append(f"not in this summary: {len(s.get('not_run', []))} scenes of the split never run, "
-                    f"{len(s.get('stale', []))} with results of another configuration")
+                    f"{len(s.get('stale', []))} with results of another configuration or scene file, "
+                    f"{len(s.get('dataset_missing', []))} missing from the dataset (not complete)")
     if rows:
-        text += ["", table(rows, ["metric", "mean", "std", "n", "n failed", "direction", "kind"])]
+        text += ["", table(rows, ["metric", "mean", "std", "n", "n failed", "n undefined", "direction", "kind"])]
     text += ["", f"end-to-end {_fmt(tim['end_to_end_s']['mean'])} s/scene (mean), peak memory "
                  f"{_fmt(tim['peak_memory_mb']['max'])} MiB (max)"]
-    if not_applicable:
-        text += ["", "not applicable to these scenes: " + ", ".join(not_applicable)]
+    if not_applicable and c["ok"]:  # with no scene reconstructed, no metric was tried
+        text += ["", "not applicable to the reconstructed scenes: " + ", ".join(not_applicable)]
+    elif not c["ok"]:
+        text += ["", "no scene was reconstructed: no metric computed"]
+    mu = s.get("metric_undefined") or {}
+    if mu:
+        text += ["", "undefined (NaN with its reason: a result, not averaged in, not scored again):"]
+        text += [f"  {name}: on {e['n']} scene(s), first on {e['scene_id']}: {e['message']}" for name, e in mu.items()]
     text += ["", f"results: {result.method_dir}  (summary: {result.summary_path})"]
     emit(args, {"summary_path": str(result.summary_path), **s}, "\n".join(text))
     problems = _problems(s)

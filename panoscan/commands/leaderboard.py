@@ -11,7 +11,13 @@ The HTML page is self-contained (sortable tables, a qualitative grid with zoomed
 Examples:
   panoscan leaderboard results
   panoscan leaderboard results/demo/test --format latex --out table.tex
-  panoscan leaderboard results --format html --out leaderboard.html --data demo-output/dataset --scenes s0003
+  panoscan leaderboard results --format html --out leaderboard.html --data demo-output/dataset \
+      --scenes scene_000000 scene_000003
+
+Counts are against the split's scene count ("2/5"); a run that does not cover the whole split (a --scenes
+run, or bench --complete-only on an incomplete dataset) is flagged with a double dagger and never marked
+best. --data must be the dataset the results were made on (checked against the scene checksums they
+record); an unknown --scenes id is an error.
 """
 
 from __future__ import annotations
@@ -31,8 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", default="md", choices=("md", "csv", "latex", "html"),
                    help="output format (default md; csv = the per-scene table)")
     p.add_argument("--out", default=None, metavar="PATH", help="write here instead of stdout")
-    p.add_argument("--scenes", nargs="+", default=None, metavar="ID", help="scenes of the HTML grid")
-    p.add_argument("--data", default=None, metavar="DIR", help="the dataset folder (ground-truth images)")
+    p.add_argument("--scenes", nargs="+", default=None, metavar="ID",
+                   help="scenes of the HTML grid (ids such as scene_000003)")
+    p.add_argument("--data", default=None, metavar="DIR",
+                   help="the dataset folder the results were made on (ground-truth images of the HTML grid)")
 
 
 def run(args: argparse.Namespace) -> int:

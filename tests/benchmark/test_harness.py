@@ -302,3 +302,142 @@ def test_failed_metric_is_scored_again_without_rerunning_the_method(data, tmp_pa
     assert "FAILED METRICS (1" in cap.err
     assert "test-flaky: failed on 1 scene(s), first on tiny0000: MissingDependencyError: test-flaky weights " \
            "missing: run panoscan weights install test-flaky" in cap.err
+
+
+# ------------------------------------------------------------------ dataset identity, incomplete datasets
+def test_results_of_another_dataset_of_the_same_name_are_not_reused(data, tmp_path):
+    """Two datasets named "tiny" with other scenes: the second is scored afresh, never mixed with the first."""
+    other = make_tiny_dataset(tmp_path / "other" / "tiny", n_scenes=3, seed=8, real=(1,), val=(2,))
+    out = tmp_path / "res"
+    first = run_benchmark("gray", data, out_dir=out, metrics=FAST)
+    again = run_benchmark("gray", other, out_dir=out, metrics=FAST)
+    fresh = run_benchmark("gray", other, out_dir=tmp_path / "fresh", metrics=FAST)
+    s = again.summary
+    assert s["counts"]["skipped"] == 0 and s["counts"]["rescored"] == 0 and s["counts"]["ok"] == 2
+    assert s["replaced"] == ["tiny0000", "tiny0001"]
+    assert s["aggregate"]["test-mae"]["mean"] == pytest.approx(fresh.summary["aggregate"]["test-mae"]["mean"])
+    assert s["aggregate"]["test-mae"]["mean"] != pytest.approx(first.summary["aggregate"]["test-mae"]["mean"])
+    manifest = _read(other / "manifest.json")
+    rec = _read(again.method_dir / "tiny0000.json")
+    assert rec["scene_sha256"] == manifest["scenes"]["tiny0000"]["sha256"]
+    assert rec["dataset_identity"]["data_dir"] == str(other.resolve()) and rec["schema_version"] == 3
+    assert s["per_scene"]["tiny0000"]["scene_sha256"] == rec["scene_sha256"]
+    # the leaderboard's stored ground truth is the new dataset's, not the first one's
+    gt_png = out / "tiny" / "_scenes" / "tiny0000" / "gt.png"
+    assert np.array_equal(read_png(gt_png), read_png(tmp_path / "fresh" / "tiny" / "_scenes" / "tiny0000" / "gt.png"))
+    # a summary never mixes the two: one scene of the first dataset again, the other is stale
+    back = run_benchmark("gray", data, out_dir=out, metrics=FAST, scene_ids=["tiny0001"])
+    assert back.summary["scenes"] == ["tiny0001"] and back.summary["stale"] == ["tiny0000"]
+    assert back.summary["replaced"] == ["tiny0001"]
+
+
+def test_scene_checksums_without_manifest_checksums_are_computed_and_cached(tmp_path):
+    from benchmark.harness import open_dataset, scene_checksums
+    from panoscan.format import file_sha256
+
+    root = make_tiny_dataset(tmp_path / "d", n_scenes=1, seed=4)
+    m = _read(root / "manifest.json")
+    for rec in m["scenes"].values():
+        del rec["sha256"]
+    (root / "manifest.json").write_text(json.dumps(m))
+    ds = open_dataset(root)
+    cache = tmp_path / "cache" / "checksums.json"
+    sums = scene_checksums(ds, ["tiny0000"], cache)
+    assert sums == {"tiny0000": file_sha256(root / "scenes" / "tiny0000.h5")}
+    assert cache.is_file() and scene_checksums(ds, ["tiny0000"], cache) == sums
+
+
+def _incomplete_copy(data, tmp_path, drop=("tiny0001",)):
+    """A copy of the dataset as an interrupted generate leaves it: split lists planned scenes, no files."""
+    root = tmp_path / "intr" / "tiny"
+    shutil.copytree(data, root)
+    m = _read(root / "manifest.json")
+    m["runs"] = [{"command": "panoscan generate --preset tiny --out intr/tiny"}]
+    for sid in drop:
+        (root / "scenes" / f"{sid}.h5").unlink()
+        del m["scenes"][sid]
+    (root / "manifest.json").write_text(json.dumps(m))
+    return root
+
+
+def test_incomplete_dataset_is_refused_unless_complete_only(data, tmp_path, capsys):
+    root = _incomplete_copy(data, tmp_path)
+    out = tmp_path / "res"
+    with pytest.raises(PanoScanError, match=r"is incomplete: 1 of the 2 chosen scenes of split 'test' are not "
+                                            r"complete .*tiny0001.*rerun `panoscan generate --preset tiny --out "
+                                            r"intr/tiny`.*--complete-only.*the 1 complete scene"):
+        run_benchmark("gray", root, out_dir=out, metrics=FAST)
+    assert not (out / "tiny" / "test" / "gray" / "tiny0001.json").exists()
+    r = run_benchmark("gray", root, out_dir=out, metrics=FAST, complete_only=True)
+    s = r.summary
+    assert s["failures"] == [] and s["counts"]["total"] == 1 and s["counts"]["ok"] == 1
+    assert s["dataset_missing"] == ["tiny0001"] and s["not_run"] == [] and s["split_scenes"] == 2
+    with pytest.raises(PanoScanError, match="1 of the 1 chosen scenes"):  # nothing complete to run
+        run_benchmark("gray", root, out_dir=out, metrics=FAST, scene_ids=["tiny0001"], complete_only=True)
+    # a scene the manifest does not list as complete counts as missing even when a file lies there
+    m = _read(root / "manifest.json")
+    m["scenes"]["tiny0000"]["status"] = "failed"
+    (root / "manifest.json").write_text(json.dumps(m))
+    assert main(["bench", "--method", "gray", "--data", str(root), "--out", str(out), "--metrics", *FAST]) == 1
+    assert "2 of the 2 chosen scenes" in capsys.readouterr().err
+
+
+def test_cli_complete_only(data, tmp_path, capsys):
+    root = _incomplete_copy(data, tmp_path)
+    code = main(["bench", "--method", "gray", "--data", str(root), "--out", str(tmp_path / "res"), "--metrics",
+                 *FAST, "--complete-only"])
+    cap = capsys.readouterr()
+    assert code == 0 and "1/1 scenes ok" in cap.out and "1 missing from the dataset" in cap.out
+    assert "FAILED" not in cap.err
+
+
+def test_threads_are_validated(data, tmp_path, capsys):
+    for bad in (0, -2):
+        with pytest.raises(PanoScanError, match=rf"threads must be a whole number >= 1 .*got {bad}"):
+            run_benchmark("accumulate", data, out_dir=tmp_path, metrics=FAST, threads=bad)
+        assert main(["bench", "--method", "accumulate", "--data", str(data), "--out", str(tmp_path),
+                     "--threads", str(bad)]) == 1
+        assert f"threads must be a whole number >= 1 (or unset, for the libraries' defaults), got {bad}" \
+            in capsys.readouterr().err
+    assert not (tmp_path / "tiny").exists()
+    r = run_benchmark("gray", data, out_dir=tmp_path, metrics=FAST, threads=1, scene_ids=["tiny0000"])
+    assert r.ok and r.summary["run"]["threads"] == 1
+
+
+def test_failed_scenes_are_not_called_not_applicable(data, tmp_path, capsys):
+    assert main(["bench", "--method", "test-fail", "--data", str(data), "--out", str(tmp_path),
+                 "--metrics", *FAST]) == 0
+    out = capsys.readouterr().out
+    assert "not applicable" not in out and "no scene was reconstructed: no metric computed" in out
+    assert main(["bench", "--method", "gray", "--data", str(data), "--out", str(tmp_path),
+                 "--metrics", *FAST]) == 0
+    assert "not applicable to the reconstructed scenes: test-traj" in capsys.readouterr().out
+
+
+def test_undefined_metric_is_a_result_not_a_failure(data, tmp_path, capsys):
+    metrics = ["test-mae", "test-undefined"]
+    r1 = run_benchmark("gray", data, out_dir=tmp_path, metrics=metrics)
+    s = r1.summary
+    rec = _read(r1.method_dir / "tiny0000.json")
+    assert rec["metrics"]["test-undefined"] is None and rec["metric_errors"] == {}
+    assert "no region of 10**9 pixels" in rec["metric_undefined"]["test-undefined"]
+    assert s["metric_failures"] == {} and s["metric_undefined"]["test-undefined"]["n"] == 2
+    assert s["aggregate"]["test-undefined"]["n_undefined"] == 2 and s["aggregate"]["test-undefined"]["n_failed"] == 0
+    r2 = run_benchmark("gray", data, out_dir=tmp_path, metrics=metrics)
+    assert r2.summary["counts"]["skipped"] == 2 and r2.summary["counts"]["rescored"] == 0  # not scored again
+    assert main(["bench", "--method", "gray", "--data", str(data), "--out", str(tmp_path),
+                 "--metrics", *metrics]) == 0
+    cap = capsys.readouterr()
+    assert "FAILED METRICS" not in cap.err and "0 scored again" in cap.out
+    assert "undefined (NaN with its reason" in cap.out and "test-undefined: on 2 scene(s)" in cap.out
+
+
+def test_help_examples_use_real_scene_ids():
+    import re
+
+    from panoscan.commands import bench, leaderboard
+
+    for mod in (bench, leaderboard):
+        examples = mod.__doc__.split("Examples:", 1)[1].strip("\n").split("\n\n", 1)[0]
+        ids = [i for group in re.findall(r"--scenes((?: \w+)+)", examples) for i in group.split()]
+        assert ids and all(re.fullmatch(r"scene_\d{6}", i) for i in ids), (mod.__name__, ids)

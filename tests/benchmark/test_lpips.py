@@ -99,6 +99,32 @@ def test_mask_makes_pixels_outside_irrelevant(rng, lpips_weights):
     assert lpips(exact, gt, mask) == pytest.approx(0.0, abs=1e-12)
 
 
+def test_mask_border_makes_no_step_that_flat_images_gain_from(rng, lpips_weights):
+    """A flat image at the GT's masked mean scores like other flat levels, as unmasked LPIPS has it.
+
+    With the earlier fill (both images set to the GT's masked mean outside the mask) every other level got a
+    step at the mask's border that LPIPS rewarded: 0.84 at the mean against 0.61-0.66 on the small mask.
+    """
+    from scipy import ndimage
+
+    gt = smooth(rng, (64, 128))
+    for rows, cols in ((slice(24, 40), slice(0, 40)), (slice(16, 48), slice(24, 88))):  # low coverage, a box
+        mask = np.zeros(gt.shape, bool)
+        mask[rows, cols] = True
+        mu = float(gt[mask].mean())
+        at_mean = lpips(np.full_like(gt, mu), gt, mask)
+        others = [lpips(np.full_like(gt, v), gt, mask) for v in (mu - 0.1, mu + 0.1, 0.2, 0.8)]
+        assert at_mean - float(np.mean(others)) < 0.08, (at_mean, others)
+        if rows.stop - rows.start >= 32:  # the box: LPIPS of the crop itself needs no mask at all
+            crop = gt[rows, cols]
+            c_mean = lpips(np.full_like(crop, mu), crop)
+            c_others = [lpips(np.full_like(crop, v), crop) for v in (mu - 0.1, mu + 0.1, 0.2, 0.8)]
+            gap, c_gap = at_mean - float(np.mean(others)), c_mean - float(np.mean(c_others))
+            assert abs(gap - c_gap) < 0.03, (gap, c_gap)
+        blurred = lpips(ndimage.gaussian_filter(gt, 2), gt, mask)
+        assert blurred < min([at_mean, *others])  # a flat image is worse than a blurred one either way
+
+
 def test_spatial_map(rng, lpips_weights):
     gt = smooth(rng)
     pred = gt.copy()

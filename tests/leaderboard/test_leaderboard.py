@@ -327,3 +327,137 @@ def test_html_grid_shows_only_reconstructed_scenes(results):
                              ("timeout", "timed out (Timeout)")]
     grid = page.split('id="grid-fix-test-none"', 1)[1]
     assert grid.count('alt="gamma_c') == 1 and grid.count('alt="crop of gamma_c') == 1  # s1 only
+
+
+# ------------------------------------------------------------- partial runs, footnotes, dataset identity
+def _edit_summary(results: Path, label: str, edit) -> None:
+    path = results / "fix" / "test" / label / "summary.json"
+    s = json.loads(path.read_text())
+    edit(s)
+    path.write_text(json.dumps(s))
+
+
+def _add_partial_run(results: Path, label: str = "delta", legacy: bool = False) -> None:
+    """A run of 2 of the split's 3 scenes with the best values of every column."""
+    src = results / "fix" / "test" / "alpha"
+    dst = results / "fix" / "test" / label
+    shutil.copytree(src, dst)
+
+    def edit(s):
+        s["label"] = label
+        s["method"] = {**s["method"], "name": label, "uses_gt_poses": False}
+        del s["per_scene"]["s3"]
+        for rec in s["per_scene"].values():
+            rec["metrics"] = {"up": 99.0, "down": 0.01, "rf": 0.9}
+            rec["timings"] = {**rec["timings"], "end_to_end_s": 0.01}
+            rec["peak_memory_mb"] = 1.0
+        s["scenes"] = ["s1", "s2"]
+        if not legacy:
+            s["split_scenes"], s["not_run"] = 3, ["s3"]
+    _edit_summary(results, label, edit)
+
+
+@pytest.mark.parametrize("legacy", [False, True])
+def test_partial_run_is_counted_against_the_split_and_never_marked_best(results, legacy):
+    _add_partial_run(results, legacy=legacy)
+    runs = load_runs([results])
+    md = render(runs, "md")
+    title = "Full-reference metrics"
+    d = _md_row(md, "delta ‡", title)
+    assert d[0] == "delta ‡" and d[3] == "2/3"  # against the split's 3 scenes, not "2/2"
+    assert "**" not in "".join(d)  # the best values, but over another subset: not ranked
+    b, g = _md_row(md, "beta", title), _md_row(md, "gamma_c", title)
+    assert b[1].startswith("**") and g[2].startswith("**")  # the complete runs are still ranked
+    assert "‡ partial run, not ranked (never marked best)" in md and "delta: 2 of 3 scenes (1 never run (bench the whole split))" in md
+    timing = next(t for t in build_tables(runs) if t.key == "timing")
+    row = next(r for r in timing.rows if r[0].text == "delta")
+    assert row[0].partial and not any(c.best for c in row) and row[-1].text == "2/3"
+    assert r"delta$^\ddagger$" in to_latex(build_tables(runs))
+    assert "delta &Dagger;" in render_html(runs)
+
+
+def test_partial_run_missing_from_the_dataset_says_so(results):
+    _add_partial_run(results)
+    _edit_summary(results, "delta", lambda s: s.update(not_run=[], dataset_missing=["s3"]))
+    md = render(load_runs([results]), "md")
+    assert "delta: 2 of 3 scenes (1 missing from the dataset (finish it with panoscan generate))" in md
+
+
+def test_footnote_lists_only_real_metric_errors_and_undefined_values(results):
+    def edit(s):
+        s1, s3 = s["per_scene"]["s1"], s["per_scene"]["s3"]
+        s1["metrics"]["down"] = None
+        s1["metric_errors"] = {"down": "PanoScanError: boom"}
+        s3["metrics"]["rf"] = None
+        s3["metric_undefined"] = {"rf": "rf: no 64 x 64 rectangle; the value is NaN"}
+    _edit_summary(results, "beta", edit)
+    md = render(load_runs([results]), "md")
+    assert ("metric failed on some scenes (a metric error, recorded per scene; not averaged in): "
+            "beta: down on 1 of 2 reconstructed scenes") in md
+    assert ("metric undefined on some scenes (NaN with its reason, recorded per scene; a result, not averaged "
+            "in): beta: rf on 1 of 2 reconstructed scenes (rf: no 64 x 64 rectangle; the value is NaN)") in md
+    assert "alpha: rf" not in md and "on 0 of" not in md  # never computed for alpha: not an error
+    assert "–: no value (the metric was not requested" in md
+
+
+def test_runs_that_scored_different_scene_files_are_refused(results):
+    _edit_summary(results, "alpha", lambda s: s["per_scene"]["s1"].update(scene_sha256="a" * 64))
+    _edit_summary(results, "beta", lambda s: s["per_scene"]["s1"].update(scene_sha256="a" * 64))
+    assert len(load_runs([results])) == 3
+    _edit_summary(results, "gamma_c", lambda s: s["per_scene"]["s1"].update(scene_sha256="b" * 64))
+    with pytest.raises(PanoScanError, match=r"scored different files for scene 's1' \(sha256 aaaaaaaaaaaa\.\.\. "
+                                            r"and bbbbbbbbbbbb\.\.\.\)"):
+        load_runs([results])
+
+
+def test_stored_gt_of_another_scene_file_is_not_shown(results):
+    for label in METHODS:
+        _edit_summary(results, label, lambda s: s["per_scene"]["s1"].update(scene_sha256="a" * 64))
+    (results / "fix" / "_scenes" / "s1" / "scene.json").write_text(json.dumps({"scene_sha256": "b" * 64}))
+    page = render_html(load_runs([results]), scenes=["s1"])
+    assert 'alt="ground truth"' not in page and "ground truth: not available" in page
+    (results / "fix" / "_scenes" / "s1" / "scene.json").write_text(json.dumps({"scene_sha256": "a" * 64}))
+    assert 'alt="ground truth"' in render_html(load_runs([results]), scenes=["s1"])
+
+
+def test_unknown_grid_scene_is_an_error(results, tmp_path, capsys):
+    from panoscan.errors import UnknownNameError
+
+    with pytest.raises(UnknownNameError, match=r"scene 'nosuch' is in none of the runs \(their scenes: s1, s2, s3\)"):
+        render_html(load_runs([results]), scenes=["s1", "nosuch"])
+    assert main(["leaderboard", str(results), "--format", "html", "--scenes", "s4", "--out",
+                 str(tmp_path / "x.html")]) == 1
+    assert "scene 's4' is in none of the runs" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def bench_results(tmp_path_factory):
+    """gray on a tiny dataset, and a same-named dataset of other scenes and one of another name."""
+    from benchmark.harness import run_benchmark
+    from benchmark.testing import make_tiny_dataset
+
+    root = tmp_path_factory.mktemp("lbdata")
+    a = make_tiny_dataset(root / "a" / "tiny", n_scenes=2, seed=3)
+    b = make_tiny_dataset(root / "b" / "tiny", n_scenes=2, seed=8)
+    c = make_tiny_dataset(root / "c", n_scenes=2, seed=9, name="other")
+    run_benchmark("gray", a, out_dir=root / "res", metrics=["psnr"])
+    return root / "res", a, b, c
+
+
+def test_html_data_must_be_the_dataset_of_the_results(bench_results, results, tmp_path, capsys):
+    res, a, b, c = bench_results
+    runs = load_runs([res])
+    page = render_html(runs, data_dir=a)
+    assert page.count('alt="ground truth"') == 2
+    with pytest.raises(PanoScanError, match=r"--data .* does not match the results: run 'gray' scored scene "
+                                            r"'tiny0000' from a file with sha256"):
+        render_html(runs, data_dir=b)  # same name, other scenes
+    with pytest.raises(PanoScanError, match=r"is dataset 'other', which matches none of the results \(their "
+                                            r"datasets: tiny"):
+        render_html(runs, data_dir=c)
+    with pytest.raises(PanoScanError, match=r"is dataset 'tiny', which matches none of the results \(their "
+                                            r"datasets: fix"):
+        render_html(load_runs([results]), data_dir=a)  # results without checksums: the name decides
+    assert main(["leaderboard", str(res), "--format", "html", "--data", str(b), "--out",
+                 str(tmp_path / "y.html")]) == 1
+    assert "does not match the results" in capsys.readouterr().err and not (tmp_path / "y.html").exists()
