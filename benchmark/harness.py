@@ -74,7 +74,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -248,7 +248,7 @@ def metric_specs(names: Sequence[str] | None = None) -> tuple[dict[str, Any], di
             extras are missing, are left out and reported).
 
     Returns:
-        (metrics name -> Metric, specs name -> {kind, higher_is_better, range, unit, requires},
+        (metrics name -> Metric, specs name -> {kind, higher_is_better, range, unit, requires, version},
         unavailable name -> reason).
 
     Raises:
@@ -278,7 +278,8 @@ def metric_specs(names: Sequence[str] | None = None) -> tuple[dict[str, Any], di
         metrics[name] = m
         specs[name] = {"kind": str(m.kind), "higher_is_better": bool(m.higher_is_better),
                        "range": _jsonable_range(m.range), "unit": str(getattr(m, "unit", "") or ""),
-                       "requires": list(getattr(m, "requires", ()) or ())}
+                       "requires": list(getattr(m, "requires", ()) or ()),
+                       "version": str(getattr(m, "version", "1") or "1")}
     return metrics, specs, unavailable
 
 
@@ -290,9 +291,17 @@ def _method_fields(method: dict[str, Any]) -> dict[str, Any]:
     return {"method": method["name"], "version": method["version"], "config": method["config"]}
 
 
-def run_key(method: dict[str, Any], alignment: str, metric_names: Sequence[str]) -> str:
-    """The rerun key: a hash of method name, version, configuration, alignment and metric set."""
-    return _key({**_method_fields(method), "alignment": alignment, "metrics": sorted(metric_names)})
+def run_key(method: dict[str, Any], alignment: str, metrics: Sequence[str] | Mapping[str, Mapping[str, Any]]) -> str:
+    """The rerun key: a hash of method name, version, configuration, alignment and metric set.
+
+    ``metrics`` is the metric names, or their specs (:func:`metric_specs`): then a metric whose ``version``
+    is not "1" enters as ``name@version``, so a changed metric makes stored results score again.
+    """
+    if isinstance(metrics, Mapping):
+        names = [n if str(spec.get("version", "1")) == "1" else f"{n}@{spec['version']}" for n, spec in metrics.items()]
+    else:
+        names = list(metrics)
+    return _key({**_method_fields(method), "alignment": alignment, "metrics": sorted(names)})
 
 
 def method_key(method: dict[str, Any]) -> str:
@@ -800,7 +809,7 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
         except ImportError as exc:
             raise PanoScanError(f"alignment {alignment!r} needs benchmark.metrics.full_reference.align: {exc}") \
                 from None
-    key = run_key(method, alignment, list(specs))
+    key = run_key(method, alignment, specs)
     mkey = method_key(method)
 
     out_root = Path(out_dir) if out_dir is not None else Path("results")

@@ -9,6 +9,7 @@ yaw sweep) with a simple DVS model, for tests and examples, until ``panoscan gen
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -203,6 +204,8 @@ TEST_VALID = _metric("test-valid", masked_fraction, True, (0.0, 1.0), "reference
 TEST_TRAJ = _metric("test-traj", trajectory_length_gap, False, (0.0, 180.0), "trajectory")
 TEST_FLAKY = _metric("test-flaky", flaky_metric, True, (0.0, 1.0), "full_reference")
 TEST_UNDEFINED = _metric("test-undefined", undefined_metric, False, (0.0, 1.0), "full_reference")
+#: ``test-mae`` after a change of its values (register it as "test-mae" to see stored results scored again)
+TEST_MAE_V2 = dataclasses.replace(TEST_MAE, version="2")
 
 #: name -> ``module:attr`` of every test metric.
 TEST_METRICS: dict[str, str] = {"test-mae": f"{__name__}:TEST_MAE", "test-valid": f"{__name__}:TEST_VALID",

@@ -15,7 +15,7 @@ from typing import Any
 
 from panoscan.errors import PanoScanError
 
-__all__ = ["Run", "load_runs", "check_same_scene_files", "SUPPORTED_SCHEMA"]
+__all__ = ["Run", "load_runs", "check_same_scene_files", "check_same_metric_versions", "SUPPORTED_SCHEMA"]
 
 #: The newest summary schema this leaderboard reads (2: RESULTS/<dataset>/<split>/<label>/; 3: scene
 #: checksums, the dataset's identity, undefined metrics and the scenes missing from the dataset recorded).
@@ -186,7 +186,29 @@ def load_runs(paths: list[str | Path] | tuple[str | Path, ...]) -> list[Run]:
             runs[key] = run
     out = sorted(runs.values(), key=lambda r: (*r.group, r.label))
     check_same_scene_files(out)
+    check_same_metric_versions(out)
     return out
+
+
+def check_same_metric_versions(runs: list[Run]) -> None:
+    """Refuse runs of one (dataset, split, alignment) scored by different versions of the same metric.
+
+    Raises:
+        PanoScanError: naming both runs, the metric and the two versions.
+    """
+    seen: dict[tuple[str, str, str, str], tuple[str, Run]] = {}
+    for run in runs:
+        for name, spec in run.specs.items():
+            version = str((spec or {}).get("version", "1"))
+            key = (*run.group, name)
+            if key not in seen:
+                seen[key] = (version, run)
+            elif seen[key][0] != version:
+                other = seen[key][1]
+                raise PanoScanError(
+                    f"runs {other.label!r} ({other.dir}) and {run.label!r} ({run.dir}) scored {name!r} with "
+                    f"different versions of it ({seen[key][0]} and {version}), so their values do not compare; "
+                    f"rerun `panoscan bench` for the older run (it scores its stored reconstructions again)")
 
 
 def check_same_scene_files(runs: list[Run]) -> None:

@@ -25,6 +25,8 @@ class Metric:
         kind: which inputs it needs.
         requires: extras it needs (e.g. ``("torch",)``).
         unit: printed after values ("dB", "deg", "").
+        version: bumped whenever the metric's values change (a fix, a new mask rule): stored results
+            scored with another version are scored again (from their stored reconstructions) on a rerun.
     """
 
     name: str
@@ -34,6 +36,7 @@ class Metric:
     kind: MetricKind
     requires: tuple[str, ...] = ()
     unit: str = ""
+    version: str = "1"
 
     @property
     def __doc__(self) -> str | None:  # type: ignore[override]

@@ -214,5 +214,6 @@ def lpips(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None, *, d
     return float(dmap[m].mean())
 
 
+#: version 2: outside a partial mask each image is extended by its own nearest valid pixel (was: gt's mean)
 LPIPS = Metric(name="lpips", fn=lpips, higher_is_better=False, range=(0.0, math.inf), kind="full_reference",
-               requires=("torch",))
+               requires=("torch",), version="2")

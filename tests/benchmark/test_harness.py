@@ -127,7 +127,7 @@ def test_metric_applicability_by_kind(data, tmp_path):
     s = r.summary
     assert set(s["metric_specs"]) | set(s["metrics_unavailable"]) == set(names)
     assert s["metric_specs"]["test-mae"] == {"kind": "full_reference", "higher_is_better": False,
-                                             "range": [0.0, 1.0], "unit": "", "requires": []}
+                                             "range": [0.0, 1.0], "unit": "", "requires": [], "version": "1"}
     kinds = {n: sp["kind"] for n, sp in s["metric_specs"].items()}
     synthetic = _read(tmp_path / "tiny" / "test" / "test-echo" / "tiny0000.json")["metrics"]
     real = _read(tmp_path / "tiny" / "test" / "test-echo" / "tiny0001.json")["metrics"]
@@ -245,6 +245,26 @@ def test_splits_have_their_own_folders_and_the_summary_covers_the_split(data, tm
     # another alignment gets its own folder by default
     r4 = run_benchmark("gray", data, out_dir=tmp_path, metrics=FAST, alignment="affine", scene_ids=["tiny0000"])
     assert r4.method_dir.name == "gray@affine" and r4.summary["label"] == "gray@affine"
+
+
+def test_a_new_metric_version_scores_stored_results_again(data, tmp_path):
+    from panoscan import registry
+
+    r1 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=["test-mae"], method_args={"seconds": 0.01})
+    assert r1.summary["metric_specs"]["test-mae"]["version"] == "1"
+    registry.register("metrics", "test-mae", "benchmark.testing:TEST_MAE_V2", replace=True)
+    try:
+        r2 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=["test-mae"],
+                           method_args={"seconds": 0.01})
+        r3 = run_benchmark("test-staged", data, out_dir=tmp_path, metrics=["test-mae"],
+                           method_args={"seconds": 0.01})
+    finally:
+        registry.register("metrics", "test-mae", "benchmark.testing:TEST_MAE", replace=True)
+    assert r2.summary["counts"]["rescored"] == 2 and r2.summary["counts"]["skipped"] == 0
+    assert r2.summary["metric_specs"]["test-mae"]["version"] == "2"
+    for sid in ("tiny0000", "tiny0001"):  # scored again from the stored reconstruction: the method did not run
+        assert r2.records[sid]["timings"]["end_to_end_s"] == r1.records[sid]["timings"]["end_to_end_s"]
+    assert r3.summary["counts"]["skipped"] == 2 and r3.summary["counts"]["rescored"] == 0
 
 
 def test_failed_metric_is_scored_again_without_rerunning_the_method(data, tmp_path, monkeypatch, capsys):

@@ -410,6 +410,17 @@ def test_runs_that_scored_different_scene_files_are_refused(results):
         load_runs([results])
 
 
+def test_runs_scored_by_different_metric_versions_are_refused(results):
+    name = next(iter(load_runs([results])[0].specs))
+    _edit_summary(results, "alpha", lambda s: s["metric_specs"][name].update(version="2"))
+    with pytest.raises(PanoScanError, match=rf"scored '{name}' with different versions of it \(1 and 2\)|"
+                                            rf"scored '{name}' with different versions of it \(2 and 1\)"):
+        load_runs([results])
+    for label in METHODS:
+        _edit_summary(results, label, lambda s: s["metric_specs"][name].update(version="2"))
+    assert len(load_runs([results])) == len(METHODS)
+
+
 def test_stored_gt_of_another_scene_file_is_not_shown(results):
     for label in METHODS:
         _edit_summary(results, label, lambda s: s["per_scene"]["s1"].update(scene_sha256="a" * 64))
