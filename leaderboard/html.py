@@ -28,6 +28,7 @@ import numpy as np
 from leaderboard.results import Run
 from leaderboard.tables import Cell, Table, _header_text, _num, build_tables
 from panoscan.errors import PanoScanError, UnknownNameError, did_you_mean
+from panoscan.provenance import short_hash
 
 __all__ = ["render_html", "choose_crop", "check_scenes", "check_data_dir", "DEFAULT_GRID_SCENES"]
 
@@ -320,7 +321,7 @@ def _meta_html(runs: list[Run]) -> str:
         mach = (p.get("machine") or {}).get("node", "?")
         items.append(f"<li>{html.escape(r.label)} on {html.escape(r.dataset)}/{html.escape(str(r.summary.get('split')))}: "
                      f"panoscan {html.escape(str(p.get('panoscan_version', '?')))}, git "
-                     f"{html.escape(str(p.get('git_hash', '?'))[:12])}, {html.escape(str(mach))}, "
+                     f"{html.escape(short_hash(p.get('git_hash')))}, {html.escape(str(mach))}, "
                      f"{html.escape(str(p.get('created', '?')))}, alignment "
                      f"{html.escape(str(r.summary.get('alignment', '?')))}</li>")
     return "<ul class=\"meta\">" + "".join(items) + "</ul>"

@@ -31,6 +31,7 @@ from typing import Any
 
 from leaderboard.results import Run
 from panoscan.errors import PanoScanError, unknown_name
+from panoscan.provenance import short_hash
 
 __all__ = ["Cell", "Column", "Table", "metric_table", "timing_table", "build_tables", "per_scene_rows",
            "group_split", "is_partial",
@@ -116,7 +117,7 @@ def provenance_line(runs: list[Run]) -> str:
     ds, split, alignment = _one_group(runs)
     provs = [r.summary.get("provenance") or {} for r in runs]
     versions = sorted({str(p.get("panoscan_version") or "?") for p in provs})
-    hashes = sorted({str(p.get("git_hash") or "?")[:12] for p in provs})
+    hashes = sorted({short_hash(p.get("git_hash")) for p in provs})
     dates = sorted({str(p.get("created") or "?") for p in provs})
     when = dates[0] if len(dates) == 1 else f"{dates[0]} to {dates[-1]}"
     return (f"provenance: dataset {ds}, split {split}, alignment {alignment}; panoscan {', '.join(versions)}, "
@@ -449,7 +450,7 @@ def _rendered() -> str:
     from panoscan._version import __version__
     from panoscan.provenance import git_hash, utc_now
 
-    return f"rendered {utc_now()} by panoscan {__version__} (git {git_hash()[:12]})"
+    return f"rendered {utc_now()} by panoscan {__version__} (git {short_hash(git_hash())})"
 
 
 def to_markdown(tables: list[Table]) -> str:

@@ -13,7 +13,7 @@ from typing import Any
 
 from panoscan._version import __version__
 
-__all__ = ["git_hash", "versions", "provenance", "utc_now"]
+__all__ = ["git_hash", "short_hash", "versions", "provenance", "utc_now"]
 
 _PKGS = ("numpy", "h5py", "opencv-python-headless", "scikit-image", "colour-science", "numba", "mitsuba",
          "torch", "dask")
@@ -31,6 +31,16 @@ def git_hash() -> str:
         return out + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def short_hash(full: object, n: int = 12) -> str:
+    """A git hash as printed in tables: its first ``n`` hex digits, keeping a ``+dirty`` mark.
+
+    A modified source tree must stay visible wherever a result's provenance is shown.
+    """
+    text = str(full or "?")
+    head, plus, tail = text.partition("+")
+    return head[:n] + (plus + tail if plus else "")
 
 
 @functools.lru_cache(maxsize=1)

@@ -19,8 +19,9 @@ leaderboard flags the run as partial).
 
 Exit status: 0 when the run completed, even if some scenes failed: a benchmark run's product is its
 result files, and failures and time-outs are recorded there and listed at the end on stderr (also with
---quiet and --json), with the first error of each failing metric. With --strict, any failed scene makes the
-exit status 3. Bad arguments (unknown method, metric or scene, a folder that is not a dataset, an empty
+--quiet and --json), with the first error of each failing metric. With --strict, any failed scene or
+failed metric (a metric error on some scene, e.g. weights not installed) makes the exit status 3; an
+undefined value (NaN with its reason) is a result and does not. Bad arguments (unknown method, metric or scene, a folder that is not a dataset, an empty
 split, an incomplete dataset without --complete-only, --workers or --threads below 1) exit with 1.
 
 Examples:
@@ -69,7 +70,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--complete-only", action="store_true",
                    help="on an incomplete dataset (interrupted generate), bench only its complete scenes "
                         "instead of refusing")
-    p.add_argument("--strict", action="store_true", help=f"exit {EXIT_FAILURES} when any scene failed")
+    p.add_argument("--strict", action="store_true", help=f"exit {EXIT_FAILURES} when any scene or metric failed")
 
 
 def _fmt(v: float | None) -> str:
@@ -131,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     problems = _problems(s)
     if problems:  # always, also with --quiet / --json: failures must not go unseen
         print("\n".join(problems), file=sys.stderr)
-    return EXIT_FAILURES if (args.strict and s["failures"]) else 0
+    return EXIT_FAILURES if (args.strict and (s["failures"] or s.get("metric_failures"))) else 0
 
 
 def _problems(s: dict) -> list[str]:

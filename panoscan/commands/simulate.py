@@ -10,11 +10,14 @@ INPUT is one of
 Pixel values become linear luminance: uint8 is sRGB-decoded to linear and divided by 255, uint16 is
 taken as linear and divided by 65535, float is taken as linear luminance as is; colour becomes luminance
 with the Rec.709 weights (videos and image files are read as BGR, stacks as RGB). With --sensor the
-frames are resized (area averaging when shrinking) to that camera preset's size.
+frames are resized (area averaging when shrinking) to that camera preset's size; frames of another aspect
+ratio are refused rather than stretched. The calibration written is the preset's only when the frames
+already have its size (frames rendered for that sensor); resized frames never went through its optics, so
+they get a nominal pinhole at its size, and the file says which (``calibration_source``).
 
-OUT ending in ``.h5`` is a scene-format file with the events and the simulator settings as attributes
-(no trajectory or ground truth); any other name gets a text file with one ``t x y p`` line per event
-(t in microseconds, p = -1 or +1). The output is written under a temporary name and renamed when
+OUT ending in ``.h5`` or ``.hdf5`` is a scene-format file with the events and the simulator settings as
+attributes (no trajectory or ground truth); OUT ending in ``.txt`` gets one ``t x y p`` line per event
+(t in microseconds, p = -1 or +1); other names are refused. The output is written under a temporary name and renamed when
 complete; an existing OUT is kept unless --force.
 """
 
@@ -41,7 +44,8 @@ _REC709 = np.array([0.2126, 0.7152, 0.0722])
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``panoscan simulate``."""
     p.add_argument("input", metavar="INPUT", help="video file, folder of images, or .npy/.npz frame stack")
-    p.add_argument("--out", required=True, metavar="OUT", help="output: scene file (.h5) or text file (t x y p)")
+    p.add_argument("--out", required=True, metavar="OUT",
+                   help="output: scene file (.h5, .hdf5) or text file (.txt: t x y p)")
     p.add_argument("--preset", default="noisy", help="simulator preset (ideal, clean, noisy, davis346, "
                                                      "dvxplorer; default noisy)")
     p.add_argument("--sim-arg", action="append", default=[], metavar="KEY=VALUE",
@@ -203,6 +207,10 @@ def run(args: argparse.Namespace) -> int:
     from simulator import EventSimulator, SimulatorConfig
 
     src, out = Path(args.input), Path(args.out)
+    kind = _OUT_KINDS.get(out.suffix.lower())
+    if kind is None:
+        raise PanoScanError(f"{out}: unknown output type {out.suffix or '(no suffix)'!r}; use one of "
+                            f"{', '.join(sorted(_OUT_KINDS))} ({'; '.join(sorted(set(_OUT_KINDS.values())))})")
     if out.exists() and not args.force:
         raise PanoScanError(f"{out}: exists (use --force to replace it)")
     if not out.parent.is_dir():
@@ -233,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
 
     bar = tqdm(total=n_frames, unit="frame", disable=args.quiet or args.json, desc="simulate")
     sim = writer = None
+    resized = False
     n_events = 0
     k = 0
     buf: list[np.ndarray] = []
@@ -261,13 +270,16 @@ def run(args: argparse.Namespace) -> int:
             if frame.ndim != 2:
                 raise PanoScanError(f"{src}: frame {k} has shape {frame.shape}, expected a 2-D image")
             if size is not None and (frame.shape[1], frame.shape[0]) != size:
+                if k == 0:
+                    _check_aspect(frame.shape[1], frame.shape[0], size, args.sensor, src)
+                resized = True
                 cv2 = _cv2()
                 shrink = frame.shape[1] > size[0] or frame.shape[0] > size[1]
                 frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
             if sim is None:
                 h, w = frame.shape
                 sim = EventSimulator(w, h, config, seed=args.seed)
-                if out.suffix.lower() == ".h5":
+                if kind == _HDF5:
                     from panoscan.format import SceneWriter
 
                     writer = SceneWriter(out, width=w, height=h)
@@ -286,9 +298,14 @@ def run(args: argparse.Namespace) -> int:
             raise PanoScanError(f"{src}: need at least 2 frames, got {k}")
         if times is not None and times.size != k:
             raise PanoScanError(f"{args.timestamps}: {times.size} timestamps for {k} frames")
-        if out.suffix.lower() == ".h5":
-            if cam is not None:
-                camera, calib = cam, f"preset {args.sensor}"
+        if kind == _HDF5:
+            if cam is not None and not resized:
+                camera, calib = cam, (f"preset {args.sensor} (the frames have its size: taken as rendered "
+                                      "through its optics)")
+            elif cam is not None:  # resized frames never went through the preset's lens
+                camera, calib = Camera.pinhole(sim.width, sim.height, NOMINAL_HFOV_DEG), (
+                    f"nominal pinhole, {NOMINAL_HFOV_DEG:g} deg horizontal FoV, at the size of preset "
+                    f"{args.sensor} (the input frames were resized to it, not rendered through its optics)")
             else:  # the input carries no optics: a nominal pinhole, said so in the file
                 camera, calib = Camera.pinhole(sim.width, sim.height, NOMINAL_HFOV_DEG), (
                     f"nominal pinhole, {NOMINAL_HFOV_DEG:g} deg horizontal FoV (pass --sensor for a preset)")
@@ -315,6 +332,20 @@ def run(args: argparse.Namespace) -> int:
 
 #: Horizontal field of view of the nominal pinhole written when the input has no calibration.
 NOMINAL_HFOV_DEG = 60.0
+_HDF5, _TEXT = "scene file", "text, one t x y p line per event"
+#: Output suffix -> what is written.
+_OUT_KINDS = {".h5": _HDF5, ".hdf5": _HDF5, ".txt": _TEXT}
+#: Largest relative difference of aspect ratio --sensor resizes across (more would stretch the image).
+_ASPECT_TOL = 0.01
+
+
+def _check_aspect(w: int, h: int, size: tuple[int, int], sensor: str, src: Path) -> None:
+    """Refuse resizing ``w x h`` frames to ``size`` when that would stretch them."""
+    a, b = w / h, size[0] / size[1]
+    if abs(a / b - 1.0) > _ASPECT_TOL:
+        raise PanoScanError(f"{src}: frames are {w} x {h} (aspect {a:.3f}), sensor {sensor} is {size[0]} x "
+                            f"{size[1]} (aspect {b:.3f}): resizing would stretch them; crop the input to the "
+                            "sensor's aspect ratio, or leave out --sensor to simulate at the input's size")
 
 
 def _input_sha256(src: Path) -> str:

@@ -247,6 +247,17 @@ def test_splits_have_their_own_folders_and_the_summary_covers_the_split(data, tm
     assert r4.method_dir.name == "gray@affine" and r4.summary["label"] == "gray@affine"
 
 
+def test_strict_fails_on_a_failed_metric_not_on_an_undefined_one(data, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "res"
+    monkeypatch.setenv(FLAKY_ENV, "1")  # the flaky metric fails on every scene ("weights not installed")
+    args = ["bench", "--method", "gray", "--data", str(data), "--out", str(out), "-q"]
+    assert main([*args, "--metrics", "test-mae", "test-flaky"]) == 0  # without --strict: a completed run
+    assert main([*args, "--metrics", "test-mae", "test-flaky", "--strict"]) == 3
+    assert "FAILED METRICS" in capsys.readouterr().err
+    monkeypatch.delenv(FLAKY_ENV)
+    assert main([*args, "--metrics", "test-mae", "test-undefined", "--strict", "--label", "u"]) == 0
+
+
 def test_a_new_metric_version_scores_stored_results_again(data, tmp_path):
     from panoscan import registry
 

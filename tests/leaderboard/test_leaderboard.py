@@ -472,3 +472,16 @@ def test_html_data_must_be_the_dataset_of_the_results(bench_results, results, tm
     assert main(["leaderboard", str(res), "--format", "html", "--data", str(b), "--out",
                  str(tmp_path / "y.html")]) == 1
     assert "does not match the results" in capsys.readouterr().err and not (tmp_path / "y.html").exists()
+
+
+def test_a_modified_source_tree_stays_visible_in_the_provenance(results):
+    from leaderboard.html import render_html
+    from panoscan.provenance import short_hash
+
+    assert short_hash("0123456789abcdef0123+dirty") == "0123456789ab+dirty"
+    assert short_hash("0123456789abcdef0123") == "0123456789ab" and short_hash(None) == "?"
+    for label in METHODS:
+        _edit_summary(results, label, lambda s: s["provenance"].update(git_hash="0123456789abcdef0123+dirty"))
+    runs = load_runs([results])
+    assert "git 0123456789ab+dirty" in render(runs, "md")
+    assert "0123456789ab+dirty" in render_html(runs)

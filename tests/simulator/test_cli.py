@@ -45,7 +45,7 @@ def test_simulate_npy_to_h5_and_txt(tmp_path, rng, capsys):
 
 
 def test_simulate_uint8_rgb_npz_timestamps_and_sensor(tmp_path, rng):
-    frames = (_stack(rng, n=6, h=26, w=35) * 255).astype(np.uint8)
+    frames = (_stack(rng, n=6, h=30, w=30) * 255).astype(np.uint8)
     rgb = np.repeat(frames[..., None], 3, axis=-1)
     np.savez(tmp_path / "f.npz", frames=rgb)
     ts = tmp_path / "t.txt"
@@ -57,8 +57,30 @@ def test_simulate_uint8_rgb_npz_timestamps_and_sensor(tmp_path, rng):
         assert (sc.width, sc.height) == (128, 128)
         ev = sc.events()
         assert len(ev) > 0 and ev["t"].max() <= 5000 and sc.attrs["simulator"]["config"]["cutoff_hz"] == 0
-        assert sc.camera.K[0, 0] == Camera.preset("dvs128").K[0, 0]
+        # resized frames never went through the preset's lens: a nominal pinhole at its size, said so
+        assert sc.camera.distortion == "none" and "resized" in sc.attrs["calibration_source"]
+        assert sc.camera.K[0, 0] == Camera.pinhole(128, 128, 60.0).K[0, 0] != Camera.preset("dvs128").K[0, 0]
     assert main(["validate", str(out), "-q"]) == 0
+
+
+def test_simulate_sensor_calibration_only_for_frames_of_its_size(tmp_path, rng, capsys):
+    cam = Camera.preset("dvs128")
+    base = rng.random((cam.height, cam.width + 4)).astype(np.float32) * 0.8 + 0.1
+    np.save(tmp_path / "f.npy", np.stack([base[:, k:k + cam.width] for k in range(4)]))
+    out = tmp_path / "o.hdf5"  # .hdf5 is a scene file too
+    assert main(["simulate", str(tmp_path / "f.npy"), "--out", str(out), "--fps", "500", "--sensor", "dvs128",
+                 "-q"]) == 0
+    with Scene(out) as sc:
+        assert sc.camera.distortion == cam.distortion and np.array_equal(sc.camera.K, cam.K)
+        assert sc.attrs["calibration_source"].startswith("preset dvs128")
+    # another aspect ratio is refused, not stretched
+    np.save(tmp_path / "wide.npy", _stack(rng, n=3, h=12, w=20))
+    assert main(["simulate", str(tmp_path / "wide.npy"), "--out", str(tmp_path / "w.h5"), "--fps", "500",
+                 "--sensor", "dvs128"]) == 1
+    assert "resizing would stretch them" in capsys.readouterr().err and not (tmp_path / "w.h5").exists()
+    for name in ("ev.npy", "ev", "ev.csv"):  # only the suffixes it can write
+        assert main(["simulate", str(tmp_path / "f.npy"), "--out", str(tmp_path / name), "--fps", "500"]) == 1
+        assert "unknown output type" in capsys.readouterr().err and not (tmp_path / name).exists()
 
 
 def test_simulate_image_folder(tmp_path, rng):
