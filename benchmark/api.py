@@ -92,7 +92,7 @@ class Reconstruction:
     """What a method returns for one scene.
 
     Attributes:
-        luma: H x W float32 display-referred luma in [0, 1], the DESIGN.md equirectangular mapping.
+        luma: H x W float32 display-referred luma in [0, 1], the docs/FORMAT.md equirectangular mapping.
         mask: H x W bool, True where the method claims a valid value (None means all valid).
         trajectory: the method's estimated ``(t_us int64[N], q float64[N, 4])`` (camera-to-world, w x y z),
             or None when it does not estimate one.

@@ -20,7 +20,7 @@ A method that raises, returns a malformed reconstruction, crashes or runs past t
 with its error (type, message, traceback tail) and the run goes on. A metric that raises or returns a
 non-finite value is recorded as missing with its error, never averaged in silently.
 
-Results (DESIGN.md "Results"; the split is part of the path, so runs on different splits never mix)::
+Results (docs/FORMAT.md "Benchmark results"; the split is part of the path, so runs on different splits never mix)::
 
     OUT/<dataset>/<split>/<label>/<scene_id>.json           one per scene (see RESULT_SCHEMA_VERSION)
     OUT/<dataset>/<split>/<label>/summary.json              metric specs, aggregates, failures
@@ -110,7 +110,7 @@ _SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+@-]*$")
 # ----------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Dataset:
-    """A dataset folder (DESIGN.md): ``manifest.json``, ``splits/<split>.txt``, ``scenes/<id>.h5``."""
+    """A dataset folder (docs/FORMAT.md): ``manifest.json``, ``splits/<split>.txt``, ``scenes/<id>.h5``."""
 
     root: Path
     name: str

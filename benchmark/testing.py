@@ -339,7 +339,7 @@ def make_tiny_dataset(root: str | Any, n_scenes: int = 2, *, seed: int = 0, real
                       pano_shape: tuple[int, int] = (64, 128), sensor: tuple[int, int] = (64, 48),
                       hfov_deg: float = 60.0, duration_s: float = 1.0, name: str = "tiny",
                       val: tuple[int, ...] = ()) -> Any:
-    """Write a tiny dataset folder (DESIGN.md layout) for tests and examples; returns its path.
+    """Write a tiny dataset folder (docs/FORMAT.md layout) for tests and examples; returns its path.
 
     Each scene: a ``sensor`` (width, height) pinhole camera, a smooth random ``pano_shape`` panorama as
     ground truth, a ``duration_s`` yaw sweep and events from :func:`tiny_events`; the GT mask is the scan's

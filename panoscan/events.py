@@ -1,4 +1,4 @@
-"""The event batch of DESIGN.md: a numpy structured array with fields x, y, t, p.
+"""The event batch of docs/FORMAT.md: a numpy structured array with fields x, y, t, p.
 
 x, y: uint16 pixel coordinates; t: int64 microseconds; p: int8 in {-1, +1}; sorted by t.
 """

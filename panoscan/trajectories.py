@@ -1,6 +1,6 @@
 """Scan trajectories: pure camera rotations like a gimbal or a hand scanning a scene.
 
-Every preset composes ``R(t) = R_y(yaw(t)) R_x(pitch(t)) R_z(roll(t))`` (camera-to-world, DESIGN.md frames:
+Every preset composes ``R(t) = R_y(yaw(t)) R_x(pitch(t)) R_z(roll(t))`` (camera-to-world, docs/FORMAT.md frames:
 yaw about the world's vertical +y axis, positive turning toward +x, i.e. toward larger panorama u;
 pitch about the camera's x axis, positive looking UP; roll about the optical axis) from smooth,
 analytic angle profiles, so the world-frame angular velocity is exact:
@@ -454,7 +454,7 @@ def sample_scan(preset: str, rng: np.random.Generator, *, rate_hz: float = 1000.
     Args:
         preset: one of :data:`SCAN_PRESETS`.
         rng: the generator every parameter is drawn from (the draw order is fixed, so a seed reproduces).
-        rate_hz: sampling rate (>= 1000 Hz, DESIGN.md).
+        rate_hz: sampling rate (>= 1000 Hz, docs/FORMAT.md).
         **overrides: config fields to set, e.g. ``duration_s=1.0``, ``speed_dps=(20, 20)`` or ``speed_dps=20``.
             For ``mixed``, keys other than ``weights`` go to the drawn preset (each must belong to at least
             one of them; presets lacking it ignore it).

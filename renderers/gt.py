@@ -1,4 +1,4 @@
-"""Ground truth of a scene: the display-referred luma panorama and the coverage mask (DESIGN.md).
+"""Ground truth of a scene: the display-referred luma panorama and the coverage mask (docs/FORMAT.md).
 
 ``gt_luma = sRGB_OETF(clip(area(Y) / y_white, 0, 1))``: the linear luminance is reduced to the ground-truth
 size with an area (box) filter in linear light, divided by the white level, clipped and sRGB-encoded.
@@ -73,7 +73,7 @@ def gt_linear(panorama_linear: Any, H: int = 512, W: int = 1024) -> np.ndarray:
 
 
 def gt_luma(panorama_linear: Any, H: int = 512, W: int = 1024, y_white: float | None = None) -> np.ndarray:
-    """The ground-truth luma panorama of DESIGN.md: ``sRGB_OETF(clip(area(Y) / y_white, 0, 1))``.
+    """The ground-truth luma panorama of docs/FORMAT.md: ``sRGB_OETF(clip(area(Y) / y_white, 0, 1))``.
 
     Args:
         panorama_linear: H0 x W0 linear luminance, or a :class:`~renderers.panorama.Panorama`.

@@ -218,7 +218,7 @@ class MitsubaRenderer:
         """Render one frame per rotation.
 
         Args:
-            panorama: H x W (W = 2H) float32 linear luminance (DESIGN.md equirectangular mapping).
+            panorama: H x W (W = 2H) float32 linear luminance (docs/FORMAT.md equirectangular mapping).
             camera: a :class:`panoscan.geometry.Camera`.
             rotations: ``[T, 3, 3]`` camera-to-world rotations.
             out: optional ``[T, h, w]`` C-contiguous float32 array to fill and return.

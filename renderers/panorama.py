@@ -12,7 +12,7 @@ __all__ = ["Panorama", "SceneSource"]
 
 @dataclass(frozen=True, eq=False)
 class Panorama:
-    """One equirectangular scene (DESIGN.md mapping), linear light.
+    """One equirectangular scene (docs/FORMAT.md mapping), linear light.
 
     Attributes:
         id: stable identifier (file stem, or ``procedural-<family>-<hash>``).

@@ -3,7 +3,7 @@
 For every sensor pixel the renderer keeps the unit bearing of its centre through the lens model
 (``camera.bearings()``: exact rays through the distortion, so the frame is a real lens image). A frame is
 then one numba kernel, parallel over rows: rotate the bearing by R (camera-to-world), map it to the
-DESIGN.md equirectangular coordinates (u, v), and sample the panorama bilinearly at (u - 0.5, v - 0.5) in
+docs/FORMAT.md equirectangular coordinates (u, v), and sample the panorama bilinearly at (u - 0.5, v - 0.5) in
 integer-centre pixel units. Sampling wraps across the phi = +-pi seam and reflects across the poles (the
 row "above" row 0 is row 0 at longitude + 180 deg), so there is no seam anywhere on the sphere.
 
@@ -545,7 +545,7 @@ class RemapRenderer:
         """Render one frame per rotation.
 
         Args:
-            panorama: H x W (W = 2H) float32 linear luminance (DESIGN.md equirectangular mapping).
+            panorama: H x W (W = 2H) float32 linear luminance (docs/FORMAT.md equirectangular mapping).
             camera: a :class:`panoscan.geometry.Camera`.
             rotations: ``[T, 3, 3]`` camera-to-world rotations.
             out: optional ``[T, h, w]`` C-contiguous float32 array to fill and return (a caller rendering

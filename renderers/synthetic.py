@@ -29,7 +29,7 @@ class SyntheticConfig:
         height: panorama height H (W = 2H).
         kind: ``texture`` (multi-octave smooth noise with edges, contrast of real scenes) or ``markers``
             (a dim uniform background with Gaussian spots at ``markers``).
-        markers: (phi_deg, theta_deg) of each marker (DESIGN.md mapping; theta positive down).
+        markers: (phi_deg, theta_deg) of each marker (docs/FORMAT.md mapping; theta positive down).
         marker_sigma_deg: angular radius (Gaussian sigma) of a marker.
         background: linear luminance of the markers background.
         contrast: ratio between the brightest and darkest texture luminance (dynamic range).

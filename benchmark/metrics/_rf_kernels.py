@@ -146,7 +146,7 @@ def accumulate_events(u_all, v_all, x, y, t, p, E, last_t, last_u, last_v, open_
     """Bilinear unsigned votes of events at panorama coordinates; optionally collect consecutive event pairs.
 
     Args:
-        u_all: (n,) continuous equirectangular u of the events (DESIGN.md).
+        u_all: (n,) continuous equirectangular u of the events (docs/FORMAT.md).
         v_all: (n,) their v.
         x: (n,) sensor columns.
         y: (n,) sensor rows.

@@ -2,7 +2,7 @@
 
 The E2Pano paper names "JS Div." and "E-Align" but defines neither; these definitions follow
 ``shared/REFERENCE-FREE-METRICS.md`` (derived from the event-generation model used by EMBA, EPBA, EKLT and
-CMax-SLAM, and the map-comparison metrics of saliency evaluation). Notation (DESIGN.md conventions, H x W
+CMax-SLAM, and the map-comparison metrics of saliency evaluation). Notation (docs/FORMAT.md conventions, H x W
 equirectangular panorama, u = column, v = row, latitude theta positive down):
 
 Event side, once per scene and reference trajectory (:class:`EventContext`, cacheable to ``.npz``):
@@ -736,7 +736,7 @@ def _build_context(events: Any, camera: Any, traj_t_us: np.ndarray, traj_q: np.n
             if len(ev) == 0:
                 continue
         d = events_to_directions(ev, camera, traj_t_us, traj_q, batch=batch)
-        # DESIGN.md mapping, vectorised (libm beats numba's scalar atan2); phi in (-pi, pi].
+        # the docs/FORMAT.md mapping, vectorised (libm beats numba's scalar atan2); phi in (-pi, pi].
         u = np.arctan2(d[:, 0], d[:, 2])
         u[u <= -math.pi] = math.pi
         u *= W / (2 * math.pi)

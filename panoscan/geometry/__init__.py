@@ -1,4 +1,4 @@
-"""Geometry: rotations, the camera model and the equirectangular sphere (DESIGN.md conventions)."""
+"""Geometry: rotations, the camera model and the equirectangular sphere (docs/FORMAT.md conventions)."""
 
 from panoscan.geometry.camera import CAMERA_PRESETS, DISTORTION_MODELS, Camera
 from panoscan.geometry.rotations import (

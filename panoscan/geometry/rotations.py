@@ -1,6 +1,6 @@
 """Rotations: unit quaternions (w, x, y, z, Hamilton) and 3 x 3 matrices, vectorised over leading dims.
 
-Conventions (DESIGN.md): float64, a quaternion q and its matrix R map camera to world
+Conventions (docs/FORMAT.md): float64, a quaternion q and its matrix R map camera to world
 (``d_world = R d_cam``); composition is ``quat_multiply(a, b) <-> R_a @ R_b``. Inputs are never mutated.
 Exponential / logarithm maps use rotation vectors (axis * angle, radians); the small-angle branches use
 Taylor series so every function stays accurate to ~1e-15 near the identity.

@@ -1,4 +1,4 @@
-"""The equirectangular mapping of DESIGN.md, coverage masks and spherical event maps.
+"""The equirectangular mapping of docs/FORMAT.md, coverage masks and spherical event maps.
 
 Longitude ``phi = atan2(d_x, d_z)`` in (-pi, pi], latitude ``theta = asin(d_y)`` (positive DOWN);
 continuous pixel coordinates ``u = (phi / 2pi + 0.5) W``, ``v = (theta / pi + 0.5) H``; pixel (row i, col j)

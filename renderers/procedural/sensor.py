@@ -1,4 +1,4 @@
-"""A spherical (equirectangular) Mitsuba sensor that follows DESIGN.md's mapping exactly.
+"""A spherical (equirectangular) Mitsuba sensor that follows the docs/FORMAT.md mapping exactly.
 
 Mitsuba has no spherical sensor, so one is registered from Python (``mi.register_sensor``). The film
 position sample ``s = ((j + dx) / W, (i + dy) / H)`` of pixel (row i, col j) is the continuous panorama
@@ -47,7 +47,7 @@ def equirect_direction(u: np.ndarray, v: np.ndarray, height: int, width: int) ->
 
 
 def direction_to_pixel(d: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous (u, v) of directions ``[..., 3]`` (DESIGN.md: u = (phi/2pi + 0.5) W, v = (theta/pi + 0.5) H)."""
+    """Continuous (u, v) of directions ``[..., 3]`` (docs/FORMAT.md: u = (phi/2pi + 0.5) W, v = (theta/pi + 0.5) H)."""
     d = np.asarray(d, dtype=np.float64)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     phi = np.arctan2(d[..., 0], d[..., 2])
