@@ -243,12 +243,13 @@ def _caption(run: Run, scene_id: str) -> str:
     rec = run.per_scene.get(scene_id) or {}
     if rec.get("status") != "ok":
         return f"{rec.get('status', 'missing')}"
-    parts = []
-    for name, spec in run.specs.items():
-        v = (rec.get("metrics") or {}).get(name)
-        if spec.get("kind") == "full_reference" and v is not None:
-            parts.append(f"{name.upper()} {v:.3g}")
-    return ", ".join(parts)
+    values = rec.get("metrics") or {}
+    for kind in ("full_reference", "reference_free"):  # the ground-truth scores, else the reference-free ones
+        parts = [f"{name.upper()} {values[name]:.3g}" for name, spec in run.specs.items()
+                 if spec.get("kind") == kind and values.get(name) is not None]
+        if parts:
+            return ", ".join(parts)
+    return "no metric value"
 
 
 _STATUS_TEXT = {"error": "failed", "timeout": "timed out", "missing": "not in this run"}

@@ -365,17 +365,27 @@ def timing_table(runs: list[Run]) -> Table | None:
                  notes=notes + [prov], split=split, alignment=alignment, provenance=prov)
 
 
+def _has_values(table: Table) -> bool:
+    """Whether any metric cell of a metric table has a value (the count columns aside)."""
+    n = len(table.columns) - len(_COUNT_COLUMNS)
+    return any(c.value is not None for row in table.rows for c in row[1:n])
+
+
 def build_tables(runs: list[Run]) -> list[Table]:
-    """Every table, group by group of (dataset, split, alignment) (metric kinds first, then timing)."""
+    """Every table, group by group of (dataset, split, alignment) (metric kinds first, then timing).
+
+    The full-reference table is left out when none of its cells has a value and another metric table
+    exists (a dataset without ground truth); when it is the only one it stays, with its counts.
+    """
     out: list[Table] = []
     for key in sorted({r.group for r in runs}):
         group = [r for r in runs if r.group == key]
         kinds = list(_KIND_ORDER) + sorted({s.get("kind") for r in group for s in r.specs.values()
                                             if s.get("kind") not in _KIND_ORDER})
-        for kind in kinds:
-            t = metric_table(group, kind)
-            if t is not None:
-                out.append(t)
+        tables = [t for t in (metric_table(group, kind) for kind in kinds) if t is not None]
+        if len(tables) > 1 and tables[0].key == "full_reference" and not _has_values(tables[0]):
+            tables = tables[1:]  # no ground truth (real captures): the reference-free tables say it all
+        out += tables
         t = timing_table(group)
         if t is not None:
             out.append(t)

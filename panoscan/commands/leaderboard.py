@@ -17,7 +17,10 @@ Examples:
 Counts are against the split's scene count ("2/5"); a run that does not cover the whole split (a --scenes
 run, or bench --complete-only on an incomplete dataset) is flagged with a double dagger and never marked
 best. --data must be the dataset the results were made on (checked against the scene checksums they
-record); an unknown --scenes id is an error.
+record); an unknown --scenes id is an error. Without --out the tables are printed on stdout, also with
+--quiet (which silences only the "wrote ..." line), so ``panoscan leaderboard RESULTS -q > table.md`` works.
+When no run has a full-reference value (a dataset without ground truth) and reference-free values exist,
+the empty full-reference table is left out.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from panoscan.commands._out import emit, say
+from panoscan.commands._out import emit
 
 NAME = "leaderboard"
 HELP = "tables (md, csv, latex) or an HTML page from benchmark results"
@@ -61,6 +64,6 @@ def run(args: argparse.Namespace) -> int:
         emit(args, info, f"wrote {out} ({len(runs)} runs, {args.format})")
     elif args.json:
         emit(args, {**info, "text": text})
-    else:
-        say(args, text.rstrip("\n"))
+    else:  # the table is the command's product: printed even with --quiet (which silences only chatter)
+        print(text.rstrip("\n"))
     return 0

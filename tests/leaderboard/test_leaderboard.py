@@ -485,3 +485,27 @@ def test_a_modified_source_tree_stays_visible_in_the_provenance(results):
     runs = load_runs([results])
     assert "git 0123456789ab+dirty" in render(runs, "md")
     assert "0123456789ab+dirty" in render_html(runs)
+
+
+def test_no_ground_truth_drops_the_empty_full_reference_table(results):
+    def drop_gt_scores(s):
+        for rec in s["per_scene"].values():
+            rec["metrics"] = {k: v for k, v in (rec.get("metrics") or {}).items() if k == "rf"}
+
+    kinds = [t.key for t in build_tables(load_runs([results])) if t.split == "test" and t.alignment == "none"]
+    assert kinds[0] == "full_reference"
+    for label in METHODS:
+        _edit_summary(results, label, drop_gt_scores)
+    runs = load_runs([results])
+    kinds = [t.key for t in build_tables(runs) if t.split == "test" and t.alignment == "none"]
+    assert "full_reference" not in kinds and "reference_free" in kinds
+    page = render_html(runs, scenes=["s1"])
+    assert "<figcaption>beta: RF 0.2</figcaption>" in page and "<figcaption>alpha: no metric value</figcaption>" in page
+
+
+def test_quiet_still_prints_the_table_without_out(results, tmp_path, capsys):
+    assert main(["leaderboard", str(results), "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "| method |" in out and "provenance" in out
+    assert main(["leaderboard", str(results), "-q", "--out", str(tmp_path / "t.md")]) == 0
+    assert capsys.readouterr().out == "" and (tmp_path / "t.md").read_text().strip()
