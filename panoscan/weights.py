@@ -152,15 +152,24 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
                             f"`panoscan weights install --force ...`") from exc
 
 
-def is_installed(name: str) -> bool:
-    """Whether the converted file exists and its arrays have the recorded hash."""
+def status(name: str) -> str:
+    """The state of a weight set's file: ``installed``, ``missing`` or ``corrupt``.
+
+    ``installed``: its arrays have the recorded hash; ``corrupt``: present, but unreadable or with other
+    arrays (reinstall with ``--force``).
+    """
     path = weight_path(name)
     if not path.is_file():
-        return False
+        return "missing"
     try:
-        return content_hash(_read_npz(path)) == _spec(name).content_sha256
+        return "installed" if content_hash(_read_npz(path)) == _spec(name).content_sha256 else "corrupt"
     except PanoScanError:
-        return False
+        return "corrupt"
+
+
+def is_installed(name: str) -> bool:
+    """Whether the converted file exists and its arrays have the recorded hash."""
+    return status(name) == "installed"
 
 
 def require(name: str) -> Path:

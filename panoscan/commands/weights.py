@@ -60,10 +60,15 @@ def run(args: argparse.Namespace) -> int:
         emit(args, {"name": args.name, "path": str(path), "installed": weights.is_installed(args.name)},
              str(path))
         return 0
-    items = [{"name": s.name, "installed": weights.is_installed(s.name), "path": str(weights.weight_path(s.name)),
-              "sources": list(s.sources), "license": s.license, "summary": s.summary}
-             for s in weights.WEIGHTS.values()]
-    rows = [[it["name"], "yes" if it["installed"] else "no", it["license"], it["summary"]] for it in items]
+    items = []
+    for s in weights.WEIGHTS.values():
+        st = weights.status(s.name)
+        items.append({"name": s.name, "installed": st == "installed", "status": st,
+                      "path": str(weights.weight_path(s.name)), "sources": list(s.sources), "license": s.license,
+                      "summary": s.summary})
+    shown = {"installed": "yes", "missing": "no"}
+    rows = [[it["name"], shown.get(it["status"], f"CORRUPT (panoscan weights install --force {it['name']})"),
+             it["license"], it["summary"]] for it in items]
     emit(args, items, table(rows, ["name", "installed", "license", "summary"])
          + f"\ncache: {weights.cache_dir()}")
     return 0

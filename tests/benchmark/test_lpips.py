@@ -160,14 +160,18 @@ def test_missing_weights_name_the_command(tmp_path, monkeypatch, rng):
         lpips(rng.random((40, 40)), rng.random((40, 40)))
 
 
-def test_corrupt_weight_file_is_refused(tmp_path, monkeypatch, lpips_weights):
+def test_corrupt_weight_file_is_refused(tmp_path, monkeypatch, lpips_weights, capsys):
     monkeypatch.setenv("PANOSCAN_WEIGHTS", str(tmp_path))
     arrays = dict(np.load(lpips_weights))
     arrays["conv1_bias"] = arrays["conv1_bias"] + 1e-3
     np.savez(tmp_path / weights.WEIGHTS["lpips"].filename, **arrays)
-    assert not weights.is_installed("lpips")
+    assert not weights.is_installed("lpips") and weights.status("lpips") == "corrupt"
     with pytest.raises(PanoScanError, match="--force"):
         weights.load("lpips")
+    assert main(["weights", "list"]) == 0  # `list` tells a corrupt file from a missing one
+    row = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("lpips"))
+    assert "CORRUPT (panoscan weights install --force lpips)" in row
+    assert weights.status("brisque") == "missing"  # this cache holds no brisque file
 
 
 def test_install_is_idempotent_when_present(lpips_weights):
