@@ -335,12 +335,30 @@ class _SceneInfo:
     num_events: int | None
     duration_s: float | None
     sha256: str = ""
+    poses: str = "none"  # the stored trajectory: "ground_truth", "estimate" (a capture's IMU), or "none"
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["path"] = str(self.path)
         d["pano_shape"] = list(self.pano_shape)
         return d
+
+
+def _poses(attrs: dict[str, Any], has_trajectory: bool) -> str:
+    """What a scene's stored trajectory is: ``ground_truth``, ``estimate`` or ``none``.
+
+    A generated scene's trajectory is the scan itself; a capture's is ground truth only when its
+    ``trajectory_source`` says so (``panoscan capture --trajectory-is-gt``), else an IMU-derived estimate,
+    which trajectory metrics must not score against.
+    """
+    if not has_trajectory:
+        return "none"
+    src = attrs.get("trajectory_source")
+    if isinstance(src, dict) and not bool(src.get("ground_truth", False)):
+        return "estimate"
+    if str(attrs.get("content", "scene")) == "capture" and not isinstance(src, dict):
+        return "estimate"
+    return "ground_truth"
 
 
 def _scene_info(scene_id: str, path: Path, sha256: str = "") -> _SceneInfo:
@@ -360,8 +378,9 @@ def _scene_info(scene_id: str, path: Path, sha256: str = "") -> _SceneInfo:
             shape = DEFAULT_PANO_SHAPE
         traj = _maybe(lambda: f.trajectory)
         t_range = _maybe(lambda: f.t_range_us)
+        poses = _poses(attrs, traj is not None and len(traj[0]) > 0)
         return _SceneInfo(scene_id=scene_id, path=path, pano_shape=shape, real=_is_real(attrs),
-                          has_gt=gt_shape is not None, has_gt_poses=traj is not None and len(traj[0]) > 0,
+                          has_gt=gt_shape is not None, has_gt_poses=poses == "ground_truth", poses=poses,
                           num_events=_maybe(lambda: int(f.num_events)),
                           duration_s=None if t_range is None else (int(t_range[1]) - int(t_range[0])) * 1e-6,
                           sha256=sha256)
@@ -669,7 +688,7 @@ def _save_scene_images(scene_dir: Path, scene_file: Any, info: _SceneInfo) -> st
             write_png(scene_dir / "gt.png", np.asarray(scene_file.gt_luma, dtype=np.float32))
         except Exception as exc:  # images are a convenience: never fail a scene for them
             notes.append(f"gt.png: {type(exc).__name__}: {exc}")
-    if info.has_gt_poses and not (scene_dir / "events.png").exists():
+    if info.poses != "none" and not (scene_dir / "events.png").exists():
         try:
             emap = accumulate_events(scene_file, info.pano_shape)
             write_png(scene_dir / "events.png", normalise_event_map(emap, 99.0))
@@ -1110,7 +1129,8 @@ def _summary(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, 
                           "metric_errors": rec.get("metric_errors", {}),
                           "metric_undefined": rec.get("metric_undefined", {}),
                           "timings": tim, "peak_memory_mb": rec.get("peak_memory_mb"),
-                          "reconstruction": rec.get("reconstruction"), "skipped": bool(rec.get("skipped"))}
+                          "reconstruction": rec.get("reconstruction"), "skipped": bool(rec.get("skipped")),
+                          "poses": (rec.get("scene") or {}).get("poses")}
         if status != "ok":
             err = rec.get("error") or {}
             failures.append({"scene_id": sid, "status": status, "type": err.get("type"),

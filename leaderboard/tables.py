@@ -34,7 +34,7 @@ from panoscan.errors import PanoScanError, unknown_name
 from panoscan.provenance import short_hash
 
 __all__ = ["Cell", "Column", "Table", "metric_table", "timing_table", "build_tables", "per_scene_rows",
-           "group_split", "is_partial",
+           "group_split", "is_partial", "poses_note",
            "to_markdown", "to_latex", "to_csv", "per_scene_csv", "render", "FORMATS", "KIND_TITLES",
            "provenance_line"]
 
@@ -281,8 +281,9 @@ def metric_table(runs: list[Run], kind: str) -> Table | None:
     notes = [f"mean ± std over the scenes each method reconstructed; scenes ok counted against the split's "
              f"{len(split_ids)} scene{'s' if len(split_ids) != 1 else ''}; best in each column (among the runs that cover the split) marked by the "
              "metric's direction (↑ higher is better, ↓ lower is better)"]
-    if any(r.uses_gt_poses for r in runs):
-        notes.append("† uses ground-truth poses")
+    note = poses_note(runs)
+    if note:
+        notes.append(note)
     notes += _partial_note(runs, split_ids)
     if any(r[i].value is None for r in rows for i in range(1, len(names) + 1)):
         notes.append("–: no value (the metric was not requested for that run, does not apply to its scenes, "
@@ -292,6 +293,32 @@ def metric_table(runs: list[Run], kind: str) -> Table | None:
     prov = provenance_line(runs)
     return Table(key=kind, title=KIND_TITLES.get(kind, kind), dataset=ds, columns=columns, rows=rows,
                  notes=notes + [prov], split=split, alignment=alignment, provenance=prov)
+
+
+def _scene_poses(rec: dict[str, Any]) -> str | None:
+    """What a scene's stored poses were ("ground_truth", "estimate", "none"), from a summary's or a result's record."""
+    return rec.get("poses") or (rec.get("scene") or {}).get("poses")
+
+
+def poses_note(runs: list[Run]) -> str | None:
+    """The dagger's footnote: the marked methods read the scenes' stored poses; what those poses are.
+
+    On generated scenes they are the ground truth; on captures (``trajectory_source.ground_truth`` false)
+    an IMU-derived estimate, which the note then says, with how many scenes.
+    """
+    marked = [r for r in runs if r.uses_gt_poses]
+    if not marked:
+        return None
+    recs = [rec for r in marked for rec in r.per_scene.values()]
+    n_est = sum(1 for rec in recs if _scene_poses(rec) == "estimate")
+    if not n_est:
+        return "† uses ground-truth poses"
+    sids = {sid for r in marked for sid, rec in r.per_scene.items() if _scene_poses(rec) == "estimate"}
+    if n_est == len(recs):
+        return ("† uses the scenes' stored poses, which here are IMU-derived estimates (real captures), "
+                "not ground truth")
+    return (f"† uses the scenes' stored poses: ground truth, except on {len(sids)} real capture(s) where "
+            "they are IMU-derived estimates")
 
 
 def _failure_notes(runs: list[Run]) -> list[str]:
@@ -357,8 +384,9 @@ def timing_table(runs: list[Run]) -> Table | None:
              "to the final panorama (set-up such as loading weights not included); peak memory = the largest "
              "resident set of the method's process (max over scenes); timings depend on the machine "
              "recorded in each summary"]
-    if any(r.uses_gt_poses for r in runs):
-        notes.append("† uses ground-truth poses")
+    note = poses_note(runs)
+    if note:
+        notes.append(note)
     notes += _partial_note(runs, split_ids)
     prov = provenance_line(runs)
     return Table(key="timing", title="Run time and memory", dataset=ds, columns=columns, rows=rows,

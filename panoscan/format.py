@@ -11,6 +11,8 @@ One HDF5 file per scene::
     /frames (T x h x w f4), /frames_t (T i8)  optional
     root attrs                   schema_version, scene_id, split, seed, source, sensor, scan, simulator,
                                  renderer, panoscan_version, git_hash, created (+ versions, machine, ...)
+                                 content: "scene" (default), "events" (simulate) or "capture" (a real
+                                 recording: no /gt, optional trajectory; CAPTURE_REQUIRED_ATTRS)
 
 Dict, list and tuple attribute values are stored as JSON strings (their keys listed in the root attribute
 ``_json_attrs``) and decoded by the reader.
@@ -41,8 +43,8 @@ import numpy as np
 from panoscan.errors import FormatError, PanoScanError
 from panoscan.events import EVENT_DTYPE
 
-__all__ = ["SCHEMA_VERSION", "REQUIRED_ATTRS", "COMPRESSION_PRESETS", "SceneWriter", "Scene", "Problem",
-           "validate", "file_sha256", "build_ms_to_idx"]
+__all__ = ["SCHEMA_VERSION", "REQUIRED_ATTRS", "CAPTURE_REQUIRED_ATTRS", "CONTENTS", "COMPRESSION_PRESETS",
+           "SceneWriter", "Scene", "Problem", "validate", "file_sha256", "build_ms_to_idx"]
 
 #: Version of the layout above; readers refuse other versions.
 SCHEMA_VERSION = 1
@@ -50,6 +52,16 @@ SCHEMA_VERSION = 1
 #: Root attributes every complete scene file carries.
 REQUIRED_ATTRS: tuple[str, ...] = ("schema_version", "scene_id", "split", "seed", "source", "sensor", "scan",
                                    "simulator", "renderer", "panoscan_version", "git_hash", "created")
+
+#: Values of the root attribute ``content`` (absent: ``"scene"``): a generated scene (events, trajectory,
+#: ground truth), ``panoscan simulate``'s events-only file, or a real capture (``panoscan capture``: events,
+#: calibration, optional trajectory; no ground truth, no simulator parameters).
+CONTENTS: tuple[str, ...] = ("scene", "events", "capture")
+
+#: Root attributes every capture file (``content = "capture"``) carries.
+CAPTURE_REQUIRED_ATTRS: tuple[str, ...] = ("schema_version", "scene_id", "split", "content", "real", "source",
+                                           "sensor", "calibration_source", "pano_shape", "t_offset_us",
+                                           "panoscan_version", "git_hash", "created")
 
 #: Event fields and their on-disk dtypes (the layout is fixed by DESIGN.md).
 EVENT_FIELDS: tuple[str, ...] = ("x", "y", "t", "p")
@@ -910,8 +922,14 @@ def validate(path: str | os.PathLike[str]) -> list[Problem]:
     """Check one scene file against schema v1; returns every problem found (empty: valid).
 
     Every field of DESIGN.md is checked (dtypes, shapes, sortedness, bounds, polarity, ms_to_idx, unit
-    quaternions, calibration, ground-truth ranges, root attributes). Events are read in blocks, so memory
-    stays bounded whatever the file size. A file that is not a readable PanoScan scene gives one problem.
+    quaternions, calibration, ground-truth ranges, root attributes). What is required follows the root
+    attribute ``content`` (:data:`CONTENTS`): a ``"scene"`` needs trajectory, ground truth and
+    :data:`REQUIRED_ATTRS`; an ``"events"`` file (``panoscan simulate``) the same attributes, trajectory and
+    ground truth optional; a ``"capture"`` (a real recording, ``panoscan capture``)
+    :data:`CAPTURE_REQUIRED_ATTRS`, an optional trajectory with a ``trajectory_source``, no ``/gt`` and no
+    ``simulator``. A real recording without ``content`` is reported once and checked as a capture. Events
+    are read in blocks, so memory stays bounded whatever the file size. A file that is not a readable
+    PanoScan scene gives one problem.
     """
     p = Path(path)
     rep = _Report(p)
@@ -929,14 +947,20 @@ def validate(path: str | os.PathLike[str]) -> list[Problem]:
         if v != SCHEMA_VERSION:
             rep.add("attrs/schema_version", f"is {v!r}, expected {SCHEMA_VERSION}")
             return rep.problems
-        rep.section("attrs", _check_attrs, rep, f)
+        content = rep.section("attrs/content", _content, rep, f) or "scene"
+        rep.section("attrs", _check_attrs, rep, f, content)
         size = rep.section("/calibration", _check_calibration, rep, f)
         span = rep.section("/events", _check_events, rep, f, size)
-        # `panoscan simulate` writes events-only files (content = "events"): no trajectory or GT to check
-        events_only = _plain(f.attrs.get("content", "scene")) == "events"
-        if not (events_only and "trajectory" not in f):
+        # `panoscan simulate` writes events-only files (content = "events") and `panoscan capture` real
+        # captures (content = "capture"): their trajectory is optional, and they have no GT to check
+        optional = content in ("events", "capture")
+        if not (optional and "trajectory" not in f):
             rep.section("/trajectory", _check_trajectory, rep, f, span)
-        if not (events_only and "gt" not in f):
+        if content == "capture":
+            if "gt" in f:
+                rep.add("/gt", "present in a capture (content 'capture' holds no ground truth; a scene with a "
+                               "reference panorama is content 'scene')")
+        elif not (optional and "gt" not in f):
             rep.section("/gt", _check_gt, rep, f)
         rep.section("/frames", _check_frames, rep, f, size)
     finally:
@@ -944,11 +968,71 @@ def validate(path: str | os.PathLike[str]) -> list[Problem]:
     return rep.problems
 
 
-def _check_attrs(rep: _Report, f: Any) -> None:
+def _looks_real(attrs: dict[str, Any]) -> bool:
+    src = attrs.get("source")
+    return attrs.get("real") is True or (isinstance(src, dict) and str(src.get("kind", "")).lower() == "real")
+
+
+def _content(rep: _Report, f: Any) -> str:
+    """The file's ``content`` (an unknown or missing-but-real one is reported; then checked as its best guess)."""
+    if "content" not in f.attrs:
+        if _looks_real(_decode_attrs(f.attrs)):
+            rep.add("attrs/content", "missing: a real recording (real = true or source kind 'real') is a capture "
+                                     "file and says content = 'capture' (docs/FORMAT.md); checked as one")
+            return "capture"
+        return "scene"
+    v = _plain(f.attrs["content"])
+    if v not in CONTENTS:
+        rep.add("attrs/content", f"unknown value {v!r} (known: {', '.join(CONTENTS)}); checked as 'scene'")
+        return "scene"
+    return str(v)
+
+
+def _check_capture_attrs(rep: _Report, f: Any, attrs: dict[str, Any]) -> None:
+    if "real" in attrs and attrs["real"] is not True:
+        rep.add("attrs/real", f"must be true in a capture, got {attrs['real']!r}")
+    src = attrs.get("source")
+    if isinstance(src, dict) and "kind" in src and src["kind"] != "real":
+        rep.add("attrs/source", f"kind must be 'real' in a capture, got {src['kind']!r}")
+    if "simulator" in attrs:
+        rep.add("attrs/simulator", "present in a capture (a real recording has no simulator parameters; the "
+                                   "reference-free metrics would read them as the sensor's)")
+    for k in ("calibration_source",):
+        if k in attrs and (not isinstance(attrs[k], str) or not attrs[k]):
+            rep.add(f"attrs/{k}", f"must be a non-empty string, got {attrs[k]!r}")
+    if "t_offset_us" in attrs and (isinstance(attrs["t_offset_us"], bool) or not isinstance(attrs["t_offset_us"], int)):
+        rep.add("attrs/t_offset_us", f"must be an integer (us), got {attrs['t_offset_us']!r}")
+    if "pano_shape" in attrs:
+        ps = attrs["pano_shape"]
+        ok = (isinstance(ps, list) and len(ps) == 2 and all(isinstance(v, int) and not isinstance(v, bool)
+                                                              for v in ps) and ps[0] > 0 and ps[1] == 2 * ps[0])
+        if not ok:
+            rep.add("attrs/pano_shape", f"must be [H, 2H] with H > 0, got {ps!r}")
+    ts = attrs.get("trajectory_source")
+    if "trajectory" in f:
+        if ts is None:
+            rep.add("attrs/trajectory_source", "missing: a capture's trajectory says what it is (kind, "
+                                               "ground_truth)")
+        elif not isinstance(ts, dict):
+            rep.add("attrs/trajectory_source", f"must be a dict with kind and ground_truth, got "
+                                               f"{type(ts).__name__}")
+        else:
+            if not isinstance(ts.get("kind"), str) or not ts.get("kind"):
+                rep.add("attrs/trajectory_source", f"kind must be a non-empty string, got {ts.get('kind')!r}")
+            if not isinstance(ts.get("ground_truth"), bool):
+                rep.add("attrs/trajectory_source", f"ground_truth must be true or false, got "
+                                                   f"{ts.get('ground_truth')!r}")
+    elif ts is not None:
+        rep.add("attrs/trajectory_source", "present, but the file has no /trajectory")
+
+
+def _check_attrs(rep: _Report, f: Any, content: str = "scene") -> None:
     attrs = _decode_attrs(f.attrs)
-    for k in REQUIRED_ATTRS:
-        if k not in attrs:
+    for k in (CAPTURE_REQUIRED_ATTRS if content == "capture" else REQUIRED_ATTRS):
+        if k not in attrs and k != "content":  # a missing content is _content's to report
             rep.add(f"attrs/{k}", "missing")
+    if content == "capture":
+        _check_capture_attrs(rep, f, attrs)
     for k in ("scene_id", "split", "sensor", "panoscan_version", "git_hash", "created"):
         if k in attrs and (not isinstance(attrs[k], str) or not attrs[k]):
             rep.add(f"attrs/{k}", f"must be a non-empty string, got {attrs[k]!r}")

@@ -4,7 +4,9 @@
 (indices 0..N-1 with ``--seed``), tone-maps them (display luma of docs/FORMAT.md: sRGB of Y / y_white, in
 colour) and writes a labelled grid PNG. ``panoscan inspect SCENE.h5 [--out PNG]`` writes a scene file's
 contact sheet: GT luma, coverage mask, the event-count panorama (events mapped to the sphere with the stored
-trajectory and calibration: it must line up with the GT's edges), stored frames if any, and the trajectory.
+trajectory and calibration: it must line up with the GT's edges), the events on the sensor, the event rate,
+stored frames if any, and the trajectory; a file without ground truth (a real capture, an events-only file)
+gets the panels it has data for.
 """
 
 from __future__ import annotations
@@ -67,9 +69,10 @@ def run(args: argparse.Namespace) -> int:
         from panoscan.inspect_scene import scene_contact_sheet
 
         out, facts = scene_contact_sheet(args.path, args.out)
+        cover = (f"coverage {100 * facts['coverage']:.1f} %" if facts.get("coverage") is not None
+                 else f"{facts.get('content', 'scene')} file, no ground truth")
         emit(args, {"out": str(out), **facts},
-             f"wrote {out} ({facts['events']:,} events, coverage {100 * facts['coverage']:.1f} %, "
-             f"{facts['frames_shown']} frames shown)")
+             f"wrote {out} ({facts['events']:,} events, {cover}, {facts['frames_shown']} frames shown)")
         return 0
     if not args.source:
         raise PanoScanError("inspect: give a scene file or --source SPEC (e.g. --source procedural)")

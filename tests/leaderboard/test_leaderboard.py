@@ -509,3 +509,15 @@ def test_quiet_still_prints_the_table_without_out(results, tmp_path, capsys):
     assert "| method |" in out and "provenance" in out
     assert main(["leaderboard", str(results), "-q", "--out", str(tmp_path / "t.md")]) == 0
     assert capsys.readouterr().out == "" and (tmp_path / "t.md").read_text().strip()
+
+
+def test_dagger_note_says_when_the_stored_poses_are_imu_estimates(results):
+    from leaderboard.tables import poses_note
+
+    assert poses_note(load_runs([results])) == "† uses ground-truth poses"
+    _edit_summary(results, "alpha", lambda s: s["per_scene"]["s2"].update(poses="estimate"))
+    assert "except on 1 real capture(s) where they are IMU-derived estimates" in poses_note(load_runs([results]))
+    _edit_summary(results, "alpha", lambda s: [r.update(poses="estimate") for r in s["per_scene"].values()])
+    note = poses_note(load_runs([results]))
+    assert "IMU-derived estimates (real captures), not ground truth" in note
+    assert note in render(load_runs([results]), "md")

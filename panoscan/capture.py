@@ -1,0 +1,440 @@
+"""Real captures: import one event recording as a scene of a capture dataset (``panoscan capture``).
+
+A capture scene file (docs/FORMAT.md, ``content = "capture"``) holds the recording's events, the camera's
+calibration and, when an angular velocity is given, a rotation-only trajectory integrated from it; no
+ground truth and no simulator attributes. Its root attribute ``trajectory_source`` says what the
+trajectory is: ``ground_truth`` false for an IMU-derived estimate (the default), true only when the user
+declares it (``trajectory_is_gt``, e.g. a motion-capture or gimbal log).
+
+A capture dataset is a dataset folder (``manifest.json`` of kind ``panoscan-capture``, ``splits/``,
+``scenes/``, ``DATASET.md``) that grows one scene at a time; a generated (synthetic) dataset is never
+written into. The manifest is read, changed and written under an exclusive lock on ``.capture.lock``,
+and scene files are written under a temporary name and renamed when complete (:class:`SceneWriter`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from panoscan.errors import PanoScanError, unknown_name
+
+__all__ = ["CaptureConfig", "CaptureInputs", "CaptureResult", "MANIFEST_KIND", "SPLITS",
+           "TRAJECTORY_KINDS", "resolve_inputs", "default_scene_id", "default_pano_shape", "capture_attrs", "capture_scene",
+           "load_capture_manifest", "capture_card_text"]
+
+#: ``kind`` of a capture dataset's manifest.json.
+MANIFEST_KIND = "panoscan-capture"
+#: Manifest schema of capture datasets.
+MANIFEST_SCHEMA_VERSION = 1
+SPLITS: tuple[str, ...] = ("train", "val", "test")
+#: ``trajectory_source.kind`` values written by :func:`capture_scene`.
+TRAJECTORY_KINDS: tuple[str, ...] = ("imu_constant_angular_velocity", "imu_gyro_integrated")
+_SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_EVENT_NAMES = ("events.txt", "events.h5", "events.hdf5", "events.npy")
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """Options of an import (the CLI's defaults live here only).
+
+    Attributes:
+        split: the split the scene goes to (``train``, ``val`` or ``test``).
+        t_unit: the event file's time unit: ``auto``, ``s`` or ``us``.
+        trajectory_rate_hz: sampling rate of the integrated trajectory (>= 1 kHz, DESIGN.md).
+        nominal_hfov_deg: horizontal FoV of the nominal pinhole used when neither a calibration file nor a
+            sensor preset is given.
+        pano_height: panorama rows the benchmark reconstructs (``pano_shape`` = H x 2H); None: matched to
+            the sensor's angular resolution at the principal point (pi fx, to a multiple of 64).
+        trajectory_is_gt: declare the trajectory ground truth (e.g. from a gimbal or motion capture); an
+            IMU-integrated one is an estimate and stays ``ground_truth = false`` by default.
+    """
+
+    split: str = "test"
+    t_unit: str = "auto"
+    trajectory_rate_hz: float = 1000.0
+    nominal_hfov_deg: float = 60.0
+    pano_height: int | None = None
+    trajectory_is_gt: bool = False
+
+    def __post_init__(self) -> None:
+        from panoscan.readers import T_UNITS
+
+        if self.split not in SPLITS:
+            raise unknown_name("split", self.split, list(SPLITS))
+        if self.t_unit not in T_UNITS:
+            raise unknown_name("time unit (--t-unit)", self.t_unit, list(T_UNITS))
+        if not (math.isfinite(self.trajectory_rate_hz) and self.trajectory_rate_hz >= 1000):
+            raise PanoScanError(f"trajectory_rate_hz must be >= 1000, got {self.trajectory_rate_hz}")
+        if not 0 < self.nominal_hfov_deg < 180:
+            raise PanoScanError(f"nominal_hfov_deg must be in (0, 180), got {self.nominal_hfov_deg}")
+        if self.pano_height is not None and (isinstance(self.pano_height, bool) or int(self.pano_height) < 8
+                                             or int(self.pano_height) != self.pano_height):
+            raise PanoScanError(f"pano_height must be an integer >= 8 (or None), got {self.pano_height!r}")
+
+
+@dataclass(frozen=True)
+class CaptureInputs:
+    """The files of one import, after resolving an Event Camera Dataset style folder.
+
+    Attributes:
+        events: the event file.
+        calib: a calibration file, or None.
+        angular_velocity: an angular-velocity file, or None.
+        found: what was picked from a folder (``{"calib": path, ...}``), reported to the user.
+    """
+
+    events: Path
+    calib: Path | None = None
+    angular_velocity: Path | None = None
+    found: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CaptureResult:
+    """What :func:`capture_scene` did."""
+
+    path: Path
+    record: dict[str, Any]
+    attrs: dict[str, Any]
+    manifest_path: Path
+    notes: tuple[str, ...] = ()
+
+
+# ------------------------------------------------------------------------------------------------ inputs
+def resolve_inputs(events: str | os.PathLike[str], calib: str | os.PathLike[str] | None = None,
+                   angular_velocity: str | os.PathLike[str] | None = None) -> CaptureInputs:
+    """The files to import; a folder (the Event Camera Dataset's layout) supplies the ones not given.
+
+    A folder must hold ``events.txt`` (or ``events.h5`` / ``.hdf5`` / ``.npy``); its ``calib.txt`` and
+    ``motion.txt`` (one constant angular velocity) are used unless ``calib`` / ``angular_velocity`` are
+    given.
+
+    Raises:
+        PanoScanError: a path that does not exist, or a folder without an events file.
+    """
+    ev = Path(events)
+    found: dict[str, str] = {}
+    cal = Path(calib) if calib is not None else None
+    av = Path(angular_velocity) if angular_velocity is not None else None
+    if not ev.exists():
+        raise PanoScanError(f"{ev}: no such file or folder")
+    if ev.is_dir():
+        folder = ev
+        cands = [folder / n for n in _EVENT_NAMES if (folder / n).is_file()]
+        if not cands:
+            raise PanoScanError(f"{folder}: a folder without an events file ({', '.join(_EVENT_NAMES)}); give the "
+                                "event file itself")
+        ev = cands[0]
+        found["events"] = str(ev)
+        if cal is None and (folder / "calib.txt").is_file():
+            cal = folder / "calib.txt"
+            found["calib"] = str(cal)
+        if av is None and (folder / "motion.txt").is_file():
+            av = folder / "motion.txt"
+            found["angular_velocity"] = str(av)
+    for what, p in (("calibration", cal), ("angular-velocity", av)):
+        if p is not None and not p.is_file():
+            raise PanoScanError(f"{p}: no such {what} file")
+    return CaptureInputs(events=ev, calib=cal, angular_velocity=av, found=found)
+
+
+def default_scene_id(inputs: CaptureInputs) -> str:
+    """The scene id used without ``--id``: the file's stem, or its folder's name for ``events.*`` files."""
+    stem = inputs.events.stem
+    name = inputs.events.resolve().parent.name if stem == "events" else stem
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", name).lstrip("._-")
+    return safe or "capture"
+
+
+def default_pano_shape(camera: Any, pano_height: int | None = None) -> tuple[int, int]:
+    """(H, 2H): ``pano_height``, else the sensor's angular resolution at the principal point (H = pi fx).
+
+    Rounded to a multiple of 64 and clamped to 64..4096 rows.
+    """
+    if pano_height is not None:
+        h = int(pano_height)
+    else:
+        h = int(round(math.pi * float(camera.fx) / 64.0)) * 64
+        h = min(4096, max(64, h))
+    return h, 2 * h
+
+
+def _resolve_camera(rec: Any, *, calib: Path | None, sensor: str | None, size: tuple[int, int] | None,
+                    config: CaptureConfig, where: str) -> tuple[Any, str, str]:
+    """(camera, sensor name, calibration_source)."""
+    from panoscan.format import file_sha256
+    from panoscan.geometry import Camera
+    from panoscan.readers import read_calibration
+
+    if sensor is not None and size is not None:
+        raise PanoScanError("give the sensor as --sensor NAME or --size WxH, not both")
+    preset = Camera.preset(sensor) if sensor is not None else None
+    if preset is not None:
+        wh = (preset.width, preset.height)
+    elif size is not None:
+        wh = (int(size[0]), int(size[1]))
+    elif rec.size is not None:
+        wh = tuple(rec.size)
+    else:
+        raise PanoScanError(f"{where}: the sensor size is not in the file; pass --sensor NAME "
+                            f"({', '.join(Camera.presets())}) or --size WIDTHxHEIGHT")
+    if rec.size is not None and tuple(rec.size) != tuple(wh):
+        raise PanoScanError(f"{where}: the file says the sensor is {rec.size[0]} x {rec.size[1]}, but "
+                            f"{'--sensor ' + sensor if sensor else '--size'} gives {wh[0]} x {wh[1]}")
+    if calib is not None:
+        camera = read_calibration(calib, wh[0], wh[1])
+        source = f"file {calib} (sha256 {file_sha256(calib)})"
+    elif preset is not None:
+        camera, source = preset, f"preset {sensor}"
+    else:
+        camera = Camera.pinhole(wh[0], wh[1], config.nominal_hfov_deg)
+        source = (f"nominal pinhole, {config.nominal_hfov_deg:g} deg horizontal FoV (no --calib or --sensor: "
+                  "the sphere mapping and the reference-free metrics are approximate)")
+    return camera, sensor or "custom", source
+
+
+def _check_bounds(ev: np.ndarray, width: int, height: int, where: str) -> None:
+    for name, lim, dim in (("x", width, "width"), ("y", height, "height")):
+        a = ev[name]
+        bad = np.count_nonzero(a >= lim)
+        if bad:
+            raise PanoScanError(f"{where}: {bad} event(s) with {name} >= the sensor {dim} {lim} (largest "
+                                f"{int(a.max())}); give the right --sensor or --size (x < width, y < height)")
+
+
+# ---------------------------------------------------------------------------------------------- dataset
+def load_capture_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The capture dataset's manifest, or None for a folder that does not exist or is empty.
+
+    Raises:
+        PanoScanError: ``out_dir`` is a file, a generated (synthetic) dataset or another non-capture
+            folder, or its manifest is not readable JSON.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise PanoScanError(f"--out {out} is a file; give a dataset folder (created if missing)")
+    man = out / "manifest.json"
+    if not man.exists():
+        others = [p.name for p in out.iterdir() if p.name not in (".capture.lock",)] if out.is_dir() else []
+        if others:
+            raise PanoScanError(f"{out}: exists and is not a capture dataset (no manifest.json; holds "
+                                f"{', '.join(sorted(others)[:5])}); give a new or empty folder")
+        return None
+    try:
+        manifest = json.loads(man.read_text())
+    except (OSError, ValueError) as exc:
+        raise PanoScanError(f"{man}: not a readable manifest ({' '.join(str(exc).split())})") from None
+    kind = manifest.get("kind") if isinstance(manifest, dict) else None
+    if kind != MANIFEST_KIND:
+        what = "a generated (synthetic) dataset" if kind == "panoscan-dataset" else f"a dataset of kind {kind!r}"
+        raise PanoScanError(f"{out}: {what}; real captures are not added to it (they would pass for simulated "
+                            f"scenes): give another --out for a capture dataset (kind {MANIFEST_KIND!r})")
+    if not isinstance(manifest.get("scenes"), dict):
+        raise PanoScanError(f"{man}: no 'scenes' record dict; not a capture manifest")
+    return manifest
+
+
+@contextlib.contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """An exclusive lock on ``out/.capture.lock`` (POSIX; elsewhere no lock)."""
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with open(out / ".capture.lock", "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def capture_card_text(manifest: dict[str, Any]) -> str:
+    """DATASET.md of a capture dataset: what it is and one row per scene."""
+    recs = [r for r in manifest.get("scenes", {}).values() if isinstance(r, dict)]
+    lines = [f"# {manifest.get('name', 'capture dataset')}: real event captures", "",
+             "Real recordings imported with `panoscan capture` (docs/FORMAT.md, content `capture`): events, "
+             "calibration and, where an angular velocity was given, a rotation-only trajectory integrated "
+             "from it. No ground-truth panorama: methods are scored with reference-free metrics only, and a "
+             "trajectory marked `estimate` is not ground truth.", "",
+             "| scene | split | events | duration (s) | rate (M ev/s) | sensor | calibration | trajectory | source |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in recs:
+        traj = r.get("trajectory") or "none"
+        if r.get("trajectory"):
+            traj += " (ground truth)" if r.get("trajectory_ground_truth") else " (estimate)"
+        lines.append(f"| {r.get('scene_id')} | {r.get('split')} | {r.get('events', 0):,} | "
+                     f"{r.get('duration_us', 0) * 1e-6:.4f} | {r.get('event_rate_hz', 0) / 1e6:.3f} | "
+                     f"{r.get('sensor')} {r.get('size', ['?', '?'])[0]}x{r.get('size', ['?', '?'])[1]} | "
+                     f"{str(r.get('calibration', '?')).split(' (')[0]} | {traj} | "
+                     f"{'/'.join(Path(str((r.get('source') or {}).get('path', '?'))).parts[-2:])} |")
+    lines += ["", f"{len(recs)} scene(s); counts per split: "
+              + ", ".join(f"{s} {int((manifest.get('counts') or {}).get(s, 0))}" for s in SPLITS), ""]
+    return "\n".join(lines)
+
+
+def _save_dataset(out: Path, manifest: dict[str, Any]) -> Path:
+    (out / "splits").mkdir(parents=True, exist_ok=True)
+    recs = manifest["scenes"]
+    manifest["counts"] = {s: sum(1 for r in recs.values() if r.get("split") == s and r.get("status") == "complete")
+                          for s in SPLITS}
+    for s in SPLITS:
+        ids = [sid for sid, r in recs.items() if r.get("split") == s and r.get("status") == "complete"]
+        _write_atomic(out / "splits" / f"{s}.txt", "".join(f"{i}\n" for i in ids))
+    path = out / "manifest.json"
+    _write_atomic(path, json.dumps(manifest, indent=1, default=str))
+    _write_atomic(out / "DATASET.md", capture_card_text(manifest))
+    return path
+
+
+# -------------------------------------------------------------------------------------------------- scene
+def capture_attrs(*, scene_id: str, split: str, sensor: str, calibration_source: str, source: dict[str, Any],
+                  pano_shape: tuple[int, int], t_offset_us: int, command: str | None,
+                  trajectory_source: dict[str, Any] | None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The root attributes of a capture scene file (provenance is added by the writer)."""
+    attrs: dict[str, Any] = {
+        "scene_id": scene_id, "split": split, "content": "capture", "real": True, "sensor": sensor,
+        "calibration_source": calibration_source, "source": source, "pano_shape": [int(pano_shape[0]),
+                                                                                   int(pano_shape[1])],
+        "t_offset_us": int(t_offset_us), "command": command or "",
+    }
+    if trajectory_source is not None:
+        attrs["trajectory_source"] = trajectory_source
+    if extra:
+        attrs["capture"] = extra
+    return attrs
+
+
+def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
+                  calib: str | os.PathLike[str] | None = None, sensor: str | None = None,
+                  size: tuple[int, int] | None = None, angular_velocity: str | os.PathLike[str] | None = None,
+                  scene_id: str | None = None, config: CaptureConfig | None = None, command: str | None = None,
+                  force: bool = False) -> CaptureResult:
+    """Import one real recording as ``out_dir/scenes/<scene_id>.h5`` and record it in the dataset.
+
+    Args:
+        events: an event file (:func:`panoscan.readers.read_events`), or a folder holding ``events.txt``
+            (and maybe ``calib.txt`` and ``motion.txt``, used unless ``calib`` / ``angular_velocity``).
+        out_dir: the capture dataset folder (created when missing).
+        calib: a calibration file (:func:`panoscan.readers.read_calibration`).
+        sensor: a camera preset (its size, and its calibration unless ``calib``).
+        size: (width, height) of the sensor (without ``sensor``; then a nominal pinhole unless ``calib``).
+        angular_velocity: a file :func:`panoscan.readers.read_angular_velocity` reads; gives the
+            rotation-only trajectory.
+        scene_id: the scene's id (default: see :func:`default_scene_id`).
+        config: import options.
+        command: the command line, recorded in the file and the manifest.
+        force: replace a scene of the same id.
+
+    Raises:
+        PanoScanError: bad inputs (named), a generated dataset as ``out_dir``, an existing scene id
+            without ``force``. Nothing already in the dataset is changed then.
+    """
+    from panoscan.format import SceneWriter, file_sha256
+    from panoscan.provenance import provenance
+    from panoscan.readers import integrate_angular_velocity, read_angular_velocity, read_events
+
+    config = config or CaptureConfig()
+    out = Path(out_dir)
+    inputs = resolve_inputs(events, calib, angular_velocity)
+    sid = scene_id if scene_id is not None else default_scene_id(inputs)
+    if not _SAFE_ID.match(sid):
+        raise PanoScanError(f"scene id {sid!r}: use letters, digits, '.', '_' and '-' (starting with a letter or "
+                            "digit)")
+    load_capture_manifest(out)  # refuse a generated dataset before reading anything
+    where = str(inputs.events)
+    rec = read_events(inputs.events, t_unit=config.t_unit)
+    camera, sensor_name, cal_source = _resolve_camera(rec, calib=inputs.calib, sensor=sensor, size=size,
+                                                      config=config, where=where)
+    _check_bounds(rec.events, camera.width, camera.height, where)
+    notes: list[str] = [f"picked {k} {v}" for k, v in inputs.found.items() if k != "events"]
+    if rec.resorted:
+        notes.append(f"{rec.resorted} event(s) were out of time order in the file (stable-sorted)")
+    traj = None
+    traj_source = None
+    if inputs.angular_velocity is not None:
+        av = read_angular_velocity(inputs.angular_velocity, t_unit=config.t_unit, t_offset_us=rec.t_offset_us)
+        traj = integrate_angular_velocity(av, rec.duration_us, rate_hz=config.trajectory_rate_hz)
+        kind = "imu_constant_angular_velocity" if av.kind == "constant" else "imu_gyro_integrated"
+        traj_source = {
+            "kind": kind, "ground_truth": bool(config.trajectory_is_gt), "rotation_only": True,
+            "path": str(inputs.angular_velocity.resolve()), "sha256": file_sha256(inputs.angular_velocity),
+            "frame": "camera", "integration": "R(0) = I, R(t + dt) = R(t) exp(omega dt) (body frame)",
+            "note": ("declared ground truth by the user" if config.trajectory_is_gt else
+                     "an IMU-derived estimate (gyro bias, IMU-camera misalignment and time offset uncorrected), "
+                     "not ground truth"),
+        }
+        if av.kind == "constant":
+            traj_source["angular_velocity_rad_s"] = [float(v) for v in av.omega[0]]
+    pano = default_pano_shape(camera, config.pano_height)
+    source = {"kind": "real", "id": inputs.events.resolve().parent.name if inputs.events.stem == "events"
+              else inputs.events.name, "path": str(inputs.events.resolve()), "sha256": file_sha256(inputs.events),
+              "format": rec.format, "layout": rec.layout, "t_unit": rec.t_unit,
+              "polarity_encoding": rec.polarity_encoding}
+    if inputs.calib is not None:
+        source["calibration"] = {"path": str(inputs.calib.resolve()), "sha256": file_sha256(inputs.calib)}
+    attrs = capture_attrs(scene_id=sid, split=config.split, sensor=sensor_name, calibration_source=cal_source,
+                          source=source, pano_shape=pano, t_offset_us=rec.t_offset_us, command=command,
+                          trajectory_source=traj_source,
+                          extra={"events_resorted": rec.resorted, "config": {
+                              "t_unit": config.t_unit, "trajectory_rate_hz": config.trajectory_rate_hz,
+                              "pano_height": config.pano_height}})
+    ev = rec.events
+    with _locked(out):
+        manifest = load_capture_manifest(out)
+        scenes_dir = out / "scenes"
+        path = scenes_dir / f"{sid}.h5"
+        if manifest is not None and sid in manifest["scenes"] and not force:
+            raise PanoScanError(f"{out}: already holds scene {sid!r}; give another --id, or --force to replace it")
+        if path.exists() and not force:
+            raise PanoScanError(f"{path}: exists; give another --id, or --force to replace it")
+        scenes_dir.mkdir(parents=True, exist_ok=True)
+        with SceneWriter(path, width=camera.width, height=camera.height) as w:
+            for i in range(0, len(ev), 1 << 20):
+                w.write_events(ev[i:i + (1 << 20)])
+            w.write_calibration(camera)
+            if traj is not None:
+                w.write_trajectory(*traj)
+            w.set_attrs(**attrs)
+        prov = provenance()
+        if manifest is None:
+            manifest = {"schema_version": MANIFEST_SCHEMA_VERSION, "kind": MANIFEST_KIND, "name": out.resolve().name,
+                        "created": prov["created"], "counts": {}, "provenance": prov, "runs": [], "scenes": {}}
+        n = len(ev)
+        n_pos = int(np.count_nonzero(ev["p"] > 0))
+        dur = rec.duration_us
+        record = {
+            "scene_id": sid, "split": config.split, "status": "complete", "file": f"scenes/{path.name}",
+            "sha256": file_sha256(path), "bytes": path.stat().st_size, "events": n,
+            "positive_fraction": n_pos / n if n else 0.0, "duration_us": dur,
+            "event_rate_hz": n / (dur * 1e-6) if dur else 0.0, "sensor": sensor_name,
+            "size": [camera.width, camera.height], "calibration": cal_source, "pano_shape": list(pano),
+            "trajectory": traj_source["kind"] if traj_source else None,
+            "trajectory_ground_truth": bool(traj_source and traj_source["ground_truth"]),
+            "source": {"path": source["path"], "sha256": source["sha256"], "format": rec.format},
+            "added": prov["created"],
+        }
+        manifest["scenes"].pop(sid, None)
+        manifest["scenes"][sid] = record
+        manifest["provenance"] = prov
+        manifest["runs"].append({"command": command or "", "scene_id": sid, "started": prov["created"]})
+        man_path = _save_dataset(out, manifest)
+    return CaptureResult(path=path, record=record, attrs=attrs, manifest_path=man_path, notes=tuple(notes))

@@ -1,0 +1,97 @@
+"""Import real event recordings as scenes of a capture dataset (docs/FORMAT.md, content "capture").
+
+EVENTS is an event file or a folder in the Event Camera Dataset's layout (``events.txt``, and maybe
+``calib.txt`` and ``motion.txt``, which are then used unless --calib / --angular-velocity are given):
+
+- text, one event a line ``t x y p`` (t in seconds with a decimal point, or integer microseconds;
+  p in {0, 1} or {-1, +1}; an optional first line ``width height``),
+- HDF5 with datasets x, y, t, p in /, /events or /raw_events (or a compound /events, /CD/events),
+- .npy / .npz structured arrays with fields x, y, t, p.
+
+AEDAT, Prophesee RAW/DAT, N-Caltech .bin and rosbags are refused with what to convert them to.
+
+Each recording becomes DATASET_DIR/scenes/<id>.h5 (events from t = 0, the original time kept in
+t_offset_us; calibration from --calib, else the --sensor preset, else a nominal pinhole; no ground truth),
+listed in manifest.json, splits/<split>.txt and DATASET.md. The folder is created when missing and grows
+with each call; a generated (synthetic) dataset is refused. With --angular-velocity (``wx wy wz`` rad/s in
+the camera frame for the whole clip, or a gyro log ``t wx wy wz``) the integrated rotation-only trajectory
+is stored with ``trajectory_source.ground_truth = false`` (an IMU-derived estimate; --trajectory-is-gt
+declares it ground truth). Without a trajectory only pose-free methods (e.g. gray) can run on the scene,
+and reference-free metrics cannot be computed.
+
+Examples:
+  panoscan capture ../shared/data/events/ecd_rotation/poster_rotation --sensor davis240 --out data/ecd
+  panoscan capture rec.h5 --size 640x480 --calib calib.txt --angular-velocity gyro.txt --out data/mine
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+
+from panoscan.commands._out import emit, say
+from panoscan.errors import PanoScanError
+
+NAME = "capture"
+HELP = "import real event recordings (text, HDF5, .npy) into a capture dataset"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``panoscan capture``."""
+    from panoscan.capture import SPLITS, CaptureConfig
+    from panoscan.readers import T_UNITS
+
+    d = CaptureConfig()
+    p.add_argument("events", nargs="+", metavar="EVENTS",
+                   help="event files, or folders holding events.txt (+ calib.txt, motion.txt)")
+    p.add_argument("--out", required=True, metavar="DATASET_DIR", help="the capture dataset folder")
+    p.add_argument("--calib", metavar="FILE",
+                   help="calibration: `fx fy cx cy [k1 k2 p1 p2 [k3]]` (radtan) text, or a Camera JSON")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--sensor", metavar="NAME", help="camera preset (size, and calibration unless --calib)")
+    size.add_argument("--size", metavar="WxH", help="sensor size when no preset fits, e.g. 240x180")
+    p.add_argument("--angular-velocity", metavar="FILE",
+                   help="`wx wy wz` rad/s (camera frame, constant) or a gyro log `t wx wy wz`")
+    p.add_argument("--trajectory-is-gt", action="store_true",
+                   help="declare the trajectory ground truth (default: an IMU-derived estimate)")
+    p.add_argument("--id", default=None, metavar="NAME",
+                   help="scene id (default: the file's stem, or its folder's name for events.*)")
+    p.add_argument("--split", default=d.split, choices=SPLITS, help=f"split of the scene (default {d.split})")
+    p.add_argument("--t-unit", default=d.t_unit, choices=T_UNITS,
+                   help="time unit of the event file (default auto: a decimal point means seconds)")
+    p.add_argument("--pano-height", type=int, default=None, metavar="H",
+                   help="panorama rows methods reconstruct (default: pi * fx, to a multiple of 64)")
+    p.add_argument("--force", action="store_true", help="replace a scene of the same id")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Import each EVENTS into the dataset."""
+    from panoscan.capture import CaptureConfig, capture_scene
+    from panoscan.readers import parse_size
+
+    if args.id is not None and len(args.events) > 1:
+        raise PanoScanError(f"--id names one scene; {len(args.events)} EVENTS were given (leave --id out)")
+    config = CaptureConfig(split=args.split, t_unit=args.t_unit, pano_height=args.pano_height,
+                           trajectory_is_gt=args.trajectory_is_gt)
+    size = parse_size(args.size) if args.size else None
+    command = shlex.join(["panoscan", *getattr(args, "argv", [])])
+    done = []
+    for src in args.events:
+        res = capture_scene(src, args.out, calib=args.calib, sensor=args.sensor, size=size,
+                            angular_velocity=args.angular_velocity, scene_id=args.id, config=config,
+                            command=command, force=args.force)
+        r = res.record
+        done.append({"scene_id": r["scene_id"], "path": str(res.path), "events": r["events"],
+                     "duration_us": r["duration_us"], "size": r["size"], "trajectory": r["trajectory"],
+                     "trajectory_ground_truth": r["trajectory_ground_truth"], "calibration": r["calibration"],
+                     "pano_shape": r["pano_shape"], "notes": list(res.notes)})
+        if not args.json:
+            traj = "no trajectory" if not r["trajectory"] else (
+                f"trajectory {r['trajectory']} ({'ground truth' if r['trajectory_ground_truth'] else 'estimate'})")
+            say(args, f"{res.path}: {r['events']:,} events over {r['duration_us'] * 1e-6:.4f} s, "
+                      f"{r['size'][0]} x {r['size'][1]}, {traj}")
+            for note in res.notes:
+                say(args, f"  {note}")
+    emit(args, {"out": str(args.out), "scenes": done},
+         f"{args.out}: {len(done)} scene(s) added (split {args.split})")
+    return 0
