@@ -50,7 +50,7 @@ class CaptureConfig:
     Attributes:
         split: the split the scene goes to (``train``, ``val`` or ``test``).
         t_unit: the event file's time unit: ``auto``, ``s`` or ``us``.
-        trajectory_rate_hz: sampling rate of the integrated trajectory (>= 1 kHz, DESIGN.md).
+        trajectory_rate_hz: sampling rate of the integrated trajectory (>= 1 kHz, docs/FORMAT.md).
         nominal_hfov_deg: horizontal FoV of the nominal pinhole used when neither a calibration file nor a
             sensor preset is given.
         pano_height: panorama rows the benchmark reconstructs (``pano_shape`` = H x 2H); None: matched to

@@ -1,4 +1,4 @@
-"""The scene file, schema version 1 (DESIGN.md): a streaming writer, a lazy reader and a validator.
+"""The scene file, schema version 1 (docs/FORMAT.md): a streaming writer, a lazy reader and a validator.
 
 One HDF5 file per scene::
 
@@ -63,7 +63,7 @@ CAPTURE_REQUIRED_ATTRS: tuple[str, ...] = ("schema_version", "scene_id", "split"
                                            "sensor", "calibration_source", "pano_shape", "t_offset_us",
                                            "panoscan_version", "git_hash", "created")
 
-#: Event fields and their on-disk dtypes (the layout is fixed by DESIGN.md).
+#: Event fields and their on-disk dtypes (the layout is fixed by docs/FORMAT.md).
 EVENT_FIELDS: tuple[str, ...] = ("x", "y", "t", "p")
 _EVENT_DTYPES = {name: np.dtype(EVENT_DTYPE[name]) for name in EVENT_FIELDS}
 
@@ -921,7 +921,7 @@ class _Report:
 def validate(path: str | os.PathLike[str]) -> list[Problem]:
     """Check one scene file against schema v1; returns every problem found (empty: valid).
 
-    Every field of DESIGN.md is checked (dtypes, shapes, sortedness, bounds, polarity, ms_to_idx, unit
+    Every field of docs/FORMAT.md is checked (dtypes, shapes, sortedness, bounds, polarity, ms_to_idx, unit
     quaternions, calibration, ground-truth ranges, root attributes). What is required follows the root
     attribute ``content`` (:data:`CONTENTS`): a ``"scene"`` needs trajectory, ground truth and
     :data:`REQUIRED_ATTRS`; an ``"events"`` file (``panoscan simulate``) the same attributes, trajectory and

@@ -626,7 +626,7 @@ def integrate_angular_velocity(av: AngularVelocity, t_end_us: int, *, rate_hz: f
         (t_us int64 [N], q float64 [N, 4] w x y z).
 
     Raises:
-        PanoScanError: ``rate_hz`` below 1 kHz (DESIGN.md) or ``t_end_us`` negative.
+        PanoScanError: ``rate_hz`` below 1 kHz (docs/FORMAT.md) or ``t_end_us`` negative.
     """
     from panoscan.geometry import quat_multiply, quat_normalize, rotvec_to_quat
 
