@@ -9,6 +9,7 @@ files for the same scene (the dataset was regenerated between them) are refused:
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -190,25 +191,38 @@ def load_runs(paths: list[str | Path] | tuple[str | Path, ...]) -> list[Run]:
     return out
 
 
+def _disagreement(runs: list[Run], values: Callable[[Run], Iterable[tuple[str, str | None]]]
+                  ) -> tuple[Run, Run, str, str, str] | None:
+    """The first two runs of one group whose ``values`` differ for the same name, or None when all agree.
+
+    Returns (first run, second run, name, first value, second value); a None value takes no part.
+    """
+    seen: dict[tuple[str, ...], tuple[str, Run]] = {}
+    for run in runs:
+        for name, value in values(run):
+            if value is None:
+                continue
+            key = (*run.group, name)
+            if key not in seen:
+                seen[key] = (value, run)
+            elif seen[key][0] != value:
+                return seen[key][1], run, name, seen[key][0], value
+    return None
+
+
 def check_same_metric_versions(runs: list[Run]) -> None:
     """Refuse runs of one (dataset, split, alignment) scored by different versions of the same metric.
 
     Raises:
         PanoScanError: naming both runs, the metric and the two versions.
     """
-    seen: dict[tuple[str, str, str, str], tuple[str, Run]] = {}
-    for run in runs:
-        for name, spec in run.specs.items():
-            version = str((spec or {}).get("version", "1"))
-            key = (*run.group, name)
-            if key not in seen:
-                seen[key] = (version, run)
-            elif seen[key][0] != version:
-                other = seen[key][1]
-                raise PanoScanError(
-                    f"runs {other.label!r} ({other.dir}) and {run.label!r} ({run.dir}) scored {name!r} with "
-                    f"different versions of it ({seen[key][0]} and {version}), so their values do not compare; "
-                    f"rerun `panoscan bench` for the older run (it scores its stored reconstructions again)")
+    bad = _disagreement(runs, lambda run: ((n, str((sp or {}).get("version", "1"))) for n, sp in run.specs.items()))
+    if bad is not None:
+        other, run, name, v0, v1 = bad
+        raise PanoScanError(
+            f"runs {other.label!r} ({other.dir}) and {run.label!r} ({run.dir}) scored {name!r} with "
+            f"different versions of it ({v0} and {v1}), so their values do not compare; "
+            f"rerun `panoscan bench` for the older run (it scores its stored reconstructions again)")
 
 
 def check_same_scene_files(runs: list[Run]) -> None:
@@ -217,20 +231,12 @@ def check_same_scene_files(runs: list[Run]) -> None:
     Raises:
         PanoScanError: naming both runs, the scene and the two checksums.
     """
-    seen: dict[tuple[str, str, str, str], tuple[str, Run]] = {}
-    for run in runs:
-        for sid in run.per_scene:
-            sha = run.scene_sha256(sid)
-            if sha is None:
-                continue
-            key = (*run.group, sid)
-            if key not in seen:
-                seen[key] = (sha, run)
-            elif seen[key][0] != sha:
-                other = seen[key][1]
-                raise PanoScanError(
-                    f"runs {other.label!r} ({other.dir}) and {run.label!r} ({run.dir}) of {run.dataset!r}, split "
-                    f"{run.split!r} scored different files for scene {sid!r} (sha256 {seen[key][0][:12]}... and "
-                    f"{sha[:12]}...): the dataset was regenerated or replaced between them, so they cannot share "
-                    "a table; rerun `panoscan bench` for the older run on the current dataset, or keep their "
-                    "results in separate folders")
+    bad = _disagreement(runs, lambda run: ((sid, run.scene_sha256(sid)) for sid in run.per_scene))
+    if bad is not None:
+        other, run, sid, sha0, sha1 = bad
+        raise PanoScanError(
+            f"runs {other.label!r} ({other.dir}) and {run.label!r} ({run.dir}) of {run.dataset!r}, split "
+            f"{run.split!r} scored different files for scene {sid!r} (sha256 {sha0[:12]}... and "
+            f"{sha1[:12]}...): the dataset was regenerated or replaced between them, so they cannot share "
+            "a table; rerun `panoscan bench` for the older run on the current dataset, or keep their "
+            "results in separate folders")
