@@ -480,8 +480,8 @@ def score_reconstruction(recon: Reconstruction, scene_file: Any, info: _SceneInf
                         info_out["alignment"] = align_info
                 value = _call(metric.fn, aligned, gt[0], mask=mask)
             elif kind == "reference_free":
-                if not (info.real or explicit):
-                    continue
+                if not (info.real or explicit) or info.poses == "none":
+                    continue  # synthetic scenes unless asked; never without poses to map the events
                 ctx = contexts.get(info.path, info.pano_shape)
                 value = _call(metric.fn, recon.luma, ctx, mask=recon.mask)
             elif kind == "trajectory":

@@ -34,7 +34,7 @@ from panoscan.errors import PanoScanError, unknown_name
 from panoscan.provenance import short_hash
 
 __all__ = ["Cell", "Column", "Table", "metric_table", "timing_table", "build_tables", "per_scene_rows",
-           "group_split", "is_partial", "poses_note",
+           "group_split", "missing_from_dataset", "is_partial", "poses_note",
            "to_markdown", "to_latex", "to_csv", "per_scene_csv", "render", "FORMATS", "KIND_TITLES",
            "provenance_line"]
 
@@ -152,10 +152,26 @@ def _mark_best(rows: list[list[Cell]], col: int, higher: bool) -> None:
 
 
 def group_split(runs: list[Run]) -> list[str]:
-    """The split's scenes for runs of one group: every scene any of them saw in the split, in order."""
+    """The split's scenes for runs of one group: every scene any of them saw in the split, in order.
+
+    A scene that every run found missing from the dataset (never generated) is left out: no run could
+    cover it, so it must not make every run partial (:func:`missing_from_dataset` names them).
+    """
     ids: list[str] = []
     for run in runs:
         ids += [sid for sid in run.split_ids if sid not in ids]
+    gone = set(missing_from_dataset(runs))
+    return [sid for sid in ids if sid not in gone]
+
+
+def missing_from_dataset(runs: list[Run]) -> list[str]:
+    """The split's scenes that every run of the group found missing from the dataset, in order."""
+    if not runs:
+        return []
+    common = set.intersection(*(set(r.dataset_missing) for r in runs))
+    ids: list[str] = []
+    for run in runs:
+        ids += [sid for sid in run.split_ids if sid in common and sid not in ids]
     return ids
 
 
@@ -285,6 +301,10 @@ def metric_table(runs: list[Run], kind: str) -> Table | None:
     if note:
         notes.append(note)
     notes += _partial_note(runs, split_ids)
+    gone = missing_from_dataset(runs)
+    if gone:
+        notes.append(f"{len(gone)} scene(s) of the split are missing from the dataset for every run (not generated: "
+                     f"{', '.join(gone[:5])}{', ...' if len(gone) > 5 else ''}); counts and ranking leave them out")
     if any(r[i].value is None for r in rows for i in range(1, len(names) + 1)):
         notes.append("–: no value (the metric was not requested for that run, does not apply to its scenes, "
                      "or failed or was undefined on all of them)")
@@ -388,6 +408,10 @@ def timing_table(runs: list[Run]) -> Table | None:
     if note:
         notes.append(note)
     notes += _partial_note(runs, split_ids)
+    gone = missing_from_dataset(runs)
+    if gone:
+        notes.append(f"{len(gone)} scene(s) of the split are missing from the dataset for every run (not generated: "
+                     f"{', '.join(gone[:5])}{', ...' if len(gone) > 5 else ''}); counts and ranking leave them out")
     prov = provenance_line(runs)
     return Table(key="timing", title="Run time and memory", dataset=ds, columns=columns, rows=rows,
                  notes=notes + [prov], split=split, alignment=alignment, provenance=prov)

@@ -214,7 +214,10 @@ def _check_bounds(ev: np.ndarray, width: int, height: int, where: str) -> None:
 
 # ---------------------------------------------------------------------------------------------- dataset
 def load_capture_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The capture dataset's manifest, or None for a folder that does not exist or is empty.
+    """The capture dataset's manifest, or None for a folder that is new.
+
+    New: it does not exist, is empty, or holds only a capture dataset's own entries (scenes/, splits/,
+    the lock) without a manifest yet: another import under way, or one that stopped before writing it.
 
     Raises:
         PanoScanError: ``out_dir`` is a file, a generated (synthetic) dataset or another non-capture
@@ -225,7 +228,10 @@ def load_capture_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any] | N
         raise PanoScanError(f"--out {out} is a file; give a dataset folder (created if missing)")
     man = out / "manifest.json"
     if not man.exists():
-        others = [p.name for p in out.iterdir() if p.name not in (".capture.lock",)] if out.is_dir() else []
+        # what a capture dataset holds before its first manifest (another import under way, or one that
+        # stopped before writing it) does not make the folder foreign
+        ours = (".capture.lock", "scenes", "splits", "DATASET.md")
+        others = [p.name for p in out.iterdir() if p.name not in ours] if out.is_dir() else []
         if others:
             raise PanoScanError(f"{out}: exists and is not a capture dataset (no manifest.json; holds "
                                 f"{', '.join(sorted(others)[:5])}); give a new or empty folder")

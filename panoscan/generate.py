@@ -566,9 +566,11 @@ def pending_indices(cfg: GenerateConfig, out_dir: str | os.PathLike[str]) -> lis
     Raises:
         PanoScanError: ``out_dir`` is a file, or holds scenes of another config or beyond ``cfg.n``.
     """
-    manifest = _resumable_manifest(cfg, Path(out_dir))
+    out = Path(out_dir)
+    manifest = _resumable_manifest(cfg, out)
     recs = (manifest or {}).get("scenes", {})
-    return [i for i in range(int(cfg.n)) if recs.get(scene_id(i), {}).get("status") != "complete"]
+    return [i for i in range(int(cfg.n)) if recs.get(scene_id(i), {}).get("status") != "complete"
+            or not (out / "scenes" / f"{scene_id(i)}.h5").is_file()]
 
 
 @dataclass
@@ -623,6 +625,9 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
             redone[sid] = why
             records.pop(sid, None)  # its old record certified a file that is gone now
             path.unlink()
+        elif records.get(sid, {}).get("status") == "complete":
+            redone[sid] = "listed complete in manifest.json, but its file is missing"
+            records.pop(sid)
         todo.append(index)
     for sid in [s for s in records if int(records[s].get("index", 0)) >= cfg.n]:
         records.pop(sid)  # failed records beyond a smaller --n: not part of this dataset

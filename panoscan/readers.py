@@ -17,7 +17,9 @@ refused with an error that names the format and what to convert it to (no heavy 
 
 Field aliases: ``ts``/``timestamp``/``timestamps`` for t, ``polarity``/``pol`` for p. Time units
 (``t_unit``): ``"s"``, ``"us"`` or ``"auto"`` (text: a t written with a decimal point or an exponent is
-seconds, else microseconds; arrays: a float dtype is seconds, an integer one microseconds). Events are
+seconds, else microseconds; arrays: integers are microseconds, floats are seconds unless every value of
+the first block is a whole number, then microseconds stored as floats; float32 times whose resolution is
+coarser than 1 us are refused). Events are
 returned with t in integer microseconds from the first event (``t_offset_us`` keeps the original time
 of t = 0), sorted by t (a stable sort when the file is not, counted in ``resorted``), p in {-1, +1}.
 
@@ -236,6 +238,11 @@ def _times_us(t: np.ndarray, unit: str, where: str) -> np.ndarray:
     t = np.asarray(t)
     if t.dtype.kind == "f" and not np.all(np.isfinite(t)):
         raise PanoScanError(f"{where}: t has non-finite values")
+    if t.dtype == np.float32 and t.size:
+        res_us = float(np.spacing(np.abs(t).max())) * (1e6 if unit == "s" else 1.0)
+        if res_us > 1.0:
+            raise PanoScanError(f"{where}: t is float32, which resolves only {res_us:.3g} us at t = "
+                                f"{float(np.abs(t).max()):.9g} {unit}: store t as float64 or integer microseconds")
     if unit == "s":
         return np.rint(t.astype(np.float64) * 1e6).astype(np.int64)
     if t.dtype.kind == "f":
@@ -356,29 +363,33 @@ def _pick(names: Any, options: tuple[str, ...]) -> str | None:
     return None
 
 
-def _array_unit(t_unit: str, dtype: np.dtype) -> str:
+def _array_unit(t_unit: str, t: np.ndarray) -> str:
+    """The unit of an array's times: as given, else integers and whole-number floats us, other floats s."""
     if t_unit != "auto":
         return t_unit
-    return "s" if np.dtype(dtype).kind == "f" else "us"
+    if t.dtype.kind != "f":
+        return "us"
+    return "us" if bool(np.all(t == np.round(t))) else "s"
 
 
 def _read_fields(get: Any, n: int, names: dict[str, str], t_unit: str, where: str, block: int
                  ) -> tuple[dict[str, list[np.ndarray]], set[int], str]:
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "y", "t", "p")}
     seen: set[int] = set()
-    unit = "us"
+    unit = None
     for i in range(0, n, block):
         j = min(n, i + block)
         t = np.asarray(get(names["t"], i, j))
         if t.dtype.kind not in "fiu":
             raise PanoScanError(f"{where}: t has dtype {t.dtype}, expected numbers")
-        unit = _array_unit(t_unit, t.dtype)
+        if unit is None:  # decided once, on the first block (a later block must agree: see _times_us)
+            unit = _array_unit(t_unit, t)
         w = f"{where}: events {i}..{j - 1}"
         parts["t"].append(_times_us(t, unit, w))
         parts["x"].append(_coords(get(names["x"], i, j), "x", w))
         parts["y"].append(_coords(get(names["y"], i, j), "y", w))
         parts["p"].append(_polarity(get(names["p"], i, j), w, seen))
-    return parts, seen, unit
+    return parts, seen, unit or "us"
 
 
 def read_hdf5_events(path: str | os.PathLike[str], *, t_unit: str = "auto",
@@ -559,12 +570,17 @@ def read_calibration(path: str | os.PathLike[str], width: int, height: int) -> A
         if not isinstance(d, dict):
             raise PanoScanError(f"{p}: expected a JSON object (Camera.to_dict), got {type(d).__name__}")
         got = (d.get("width", width), d.get("height", height))
-        if tuple(int(v) for v in got) != (int(width), int(height)):
+        try:
+            size = tuple(int(v) for v in got)
+        except (TypeError, ValueError):
+            raise PanoScanError(f"{p}: width and height must be integers, got {got[0]!r} x {got[1]!r}") from None
+        if size != (int(width), int(height)):
             raise PanoScanError(f"{p}: calibration is for {got[0]} x {got[1]}, the sensor is {width} x {height}")
         try:
             return Camera.from_dict({**d, "width": int(width), "height": int(height)})
-        except PanoScanError as exc:
-            raise PanoScanError(f"{p}: {exc}") from None
+        except (PanoScanError, TypeError, ValueError, KeyError) as exc:
+            raise PanoScanError(f"{p}: not a valid camera ({type(exc).__name__}: {exc}); expected the fields "
+                                "of Camera.to_dict() (K, distortion, coeffs)") from None
     vals = [v for row in _numbers(p, "calibration") for v in row]
     if len(vals) not in (4, 8, 9):
         raise PanoScanError(f"{p}: {len(vals)} numbers; expected fx fy cx cy [k1 k2 p1 p2 [k3]] (4, 8 or 9)")
@@ -619,8 +635,9 @@ def integrate_angular_velocity(av: AngularVelocity, t_end_us: int, *, rate_hz: f
     """Rotation-only camera-to-world trajectory from an angular velocity, R(0) = identity.
 
     Body-frame integration ``R(t + dt) = R(t) exp(omega dt)``: for a constant rate ``R(t) = exp(omega t)``
-    (closed form); a gyro log is held piecewise constant between samples (the first sample before it, the
-    last after it). Sampled at ``rate_hz`` from 0 to at least ``t_end_us``.
+    (closed form); a gyro log is held piecewise constant between its samples (the first sample before it,
+    the last after it), every sample taking part whatever the log's rate. Sampled at ``rate_hz`` from 0
+    to at least ``t_end_us``.
 
     Returns:
         (t_us int64 [N], q float64 [N, 4] w x y z).
@@ -641,11 +658,13 @@ def integrate_angular_velocity(av: AngularVelocity, t_end_us: int, *, rate_hz: f
         w = np.asarray(av.omega, dtype=np.float64).reshape(-1, 3)[0]
         return t, quat_normalize(rotvec_to_quat(w[None, :] * (t[:, None] * 1e-6)))
     ts, om = np.asarray(av.t_us, dtype=np.int64), np.asarray(av.omega, dtype=np.float64)
-    # omega held on each output step: the latest gyro sample at or before the step's start
-    idx = np.clip(np.searchsorted(ts, t[:-1], side="right") - 1, 0, len(ts) - 1)
-    inc = rotvec_to_quat(om[idx] * (step * 1e-6))
-    q = np.empty((n, 4))
+    # every gyro sample is a breakpoint (a log faster than rate_hz is integrated, not undersampled): on
+    # each interval between breakpoints omega is the latest sample at or before its start
+    bp = np.union1d(t, ts[(ts > 0) & (ts < t[-1])])
+    idx = np.clip(np.searchsorted(ts, bp[:-1], side="right") - 1, 0, len(ts) - 1)
+    inc = rotvec_to_quat(om[idx] * (np.diff(bp) * 1e-6)[:, None])
+    q = np.empty((len(bp), 4))
     q[0] = (1.0, 0.0, 0.0, 0.0)
-    for k in range(1, n):
+    for k in range(1, len(bp)):
         q[k] = quat_multiply(q[k - 1], inc[k - 1])
-    return t, quat_normalize(q)
+    return t, quat_normalize(q[np.searchsorted(bp, t)])

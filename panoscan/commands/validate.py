@@ -36,6 +36,7 @@ def _dataset(folder: Path, checksum: bool) -> tuple[list[Any], int]:
     n = 0
     records: dict[str, Any] = {}
     manifest: Any = None
+    failed_ids: list[str] = []
     if not man_path.exists():
         problems.append(Problem(str(man_path), "manifest", "missing: not a dataset folder"))
     else:
@@ -58,6 +59,7 @@ def _dataset(folder: Path, checksum: bool) -> tuple[list[Any], int]:
         path = folder / str(rec.get("file") or f"scenes/{sid}.h5")
         listed.add(path.resolve())
         if status == "failed":
+            failed_ids.append(sid)  # reported once below, with the unfinished ones
             continue
         if status != "complete":
             problems.append(Problem(str(man_path), f"scenes/{sid}.status",
@@ -112,12 +114,17 @@ def _dataset(folder: Path, checksum: bool) -> tuple[list[Any], int]:
                 elif isinstance(rec, dict) and rec.get("split") not in (None, sp.stem):
                     problems.append(Problem(str(sp), f"line {line_no}",
                                             f"{sid!r} is in split {rec.get('split')!r} in manifest.json"))
-    if not_yet:
+    if not_yet or failed_ids:
         runs = manifest.get("runs") if isinstance(manifest, dict) else None
         cmd = runs[-1].get("command") if isinstance(runs, list) and runs and isinstance(runs[-1], dict) else None
+        parts = [f"{len(not_yet)} are not generated yet (e.g. {min(not_yet)})"] if not_yet else []
+        if failed_ids:
+            err = str(records[min(failed_ids)].get("error") or "?").splitlines()[0][:200]
+            parts.append(f"{len(failed_ids)} failed (e.g. {min(failed_ids)}: {err})")
+        of = f"of the {len(planned)} planned scenes, " if planned else ""
         problems.append(Problem(str(man_path), "scenes", (
-            f"incomplete: {len(not_yet)} of the {len(planned)} planned scenes are not generated yet "
-            f"(e.g. {min(not_yet)}); rerun " + (f"`{cmd}`" if cmd else "the same generate command") + " to finish")))
+            f"incomplete: {of}{' and '.join(parts)}; rerun " + (f"`{cmd}`" if cmd else "the same generate command")
+            + " to finish")))
     if records:
         for sid, rec in sorted(records.items()):
             if isinstance(rec, dict) and rec.get("status") == "complete" and sid not in in_splits:

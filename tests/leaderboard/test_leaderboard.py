@@ -383,6 +383,21 @@ def test_partial_run_missing_from_the_dataset_says_so(results):
     assert "delta: 2 of 3 scenes (1 missing from the dataset (finish it with panoscan generate))" in md
 
 
+def test_a_scene_missing_for_every_run_leaves_the_ranking_alone(results):
+    # s3 was never generated: every run lacks it, so none is partial and the best cells are still marked
+    def drop_s3(s):
+        s["per_scene"].pop("s3", None)
+        s["scenes"] = [x for x in s["scenes"] if x != "s3"]
+        s.update(not_run=[], dataset_missing=["s3"])
+
+    for label in METHODS:
+        _edit_summary(results, label, drop_s3)
+    md = render(load_runs([results]), "md")
+    assert "‡" not in md and "**" in md
+    assert "1 scene(s) of the split are missing from the dataset for every run (not generated: s3)" in md
+    assert _md_row(md, "alpha", "Full-reference")[-3] == "2/2"
+
+
 def test_footnote_lists_only_real_metric_errors_and_undefined_values(results):
     def edit(s):
         s1, s3 = s["per_scene"]["s1"], s["per_scene"]["s3"]

@@ -148,6 +148,26 @@ def test_hdf5_layouts(tmp_path, rng):
     with pytest.raises(PanoScanError, match=r"no event layout found .* /frames"):
         read_events(other)
 
+def test_array_time_units(tmp_path, rng):
+    def save(name, t):
+        a = np.zeros(len(t), dtype=[("x", "u2"), ("y", "u2"), ("t", t.dtype), ("p", "i1")])
+        a["t"], a["p"] = t, 1
+        np.save(tmp_path / name, a)
+        return tmp_path / name
+
+    us = np.arange(0, 50_000, 100)  # 50 ms of events
+    # microseconds stored as float64 are microseconds (the whole-number rule), not 50 000 s
+    rec = read_npy_events(save("f64us.npy", us.astype(np.float64)))
+    assert rec.t_unit == "us" and int(rec.events["t"][-1]) == 49_900
+    rec = read_npy_events(save("f64s.npy", 13.5 + us * 1e-6))
+    assert rec.t_unit == "s" and int(rec.events["t"][-1]) == 49_900 and rec.t_offset_us == 13_500_000
+    assert read_npy_events(save("i64.npy", us)).t_unit == "us"
+    # float32 seconds far from zero cannot hold microseconds: refused, not quantised
+    with pytest.raises(PanoScanError, match="float32, which resolves only"):
+        read_npy_events(save("f32s.npy", (1000.0 + us * 1e-6).astype(np.float32)))
+    assert read_npy_events(save("f32small.npy", (us * 1e-6 + 1e-7).astype(np.float32))).t_unit == "s"
+
+
 
 @pytest.mark.parametrize("name, head, fmt", [
     ("a.aedat4", b"#!AER-DAT4.0\r\n\x00\x01", "AEDAT 4"),
@@ -186,6 +206,10 @@ def test_calibration_files(tmp_path):
     assert read_calibration(j, 128, 128) == Camera.preset("dvs128")
     with pytest.raises(PanoScanError, match="is for 128 x 128"):
         read_calibration(j, W, H)
+    for bad, match in (({"width": None}, "must be integers"), ({"K": "x"}, "not a valid camera")):
+        j.write_text(json.dumps(bad))
+        with pytest.raises(PanoScanError, match=match):
+            read_calibration(j, W, H)
 
 
 def test_angular_velocity_constant_and_gyro_log(tmp_path):
@@ -210,6 +234,15 @@ def test_angular_velocity_constant_and_gyro_log(tmp_path):
     flip = AngularVelocity(omega=np.array([[0, 1.0, 0], [0, -1.0, 0]]), t_us=np.array([0, 10_000]), kind="gyro_log")
     _, q3 = integrate_angular_velocity(flip, 20_000)
     assert quat_angle(q3[0], q3[10]) == pytest.approx(0.01, abs=1e-9) and quat_angle(q3[0], q3[20]) < 1e-9
+    # a log faster than the trajectory (2 kHz, alternating 0 and 2 rad/s about z) is integrated, every sample
+    fast = AngularVelocity(omega=np.tile([[0, 0, 0.0], [0, 0, 2.0]], (1000, 1)), t_us=np.arange(2000) * 500,
+                           kind="gyro_log")
+    t4, q4 = integrate_angular_velocity(fast, 1_000_000)
+    assert t4[-1] == 1_000_000 and quat_angle(q4[0], q4[-1]) == pytest.approx(1.0, abs=1e-9)
+    # off-grid samples too: 0 rad/s until 1.5 ms, then 1 rad/s: 0.5 mrad at 2 ms
+    late = AngularVelocity(omega=np.array([[0, 0, 0.0], [0, 0, 1.0]]), t_us=np.array([0, 1500]), kind="gyro_log")
+    t5, q5 = integrate_angular_velocity(late, 3000)
+    assert quat_angle(q5[0], q5[2]) == pytest.approx(0.5e-3, abs=1e-12) and t5.tolist() == [0, 1000, 2000, 3000]
     f.write_text("0.5 -1.0\n")
     with pytest.raises(PanoScanError, match="wx wy wz"):
         read_angular_velocity(f)
@@ -254,6 +287,21 @@ def test_capture_scene_writes_a_valid_capture(tmp_path, rng):
     assert "clip_a" in (ds / "DATASET.md").read_text()
 
 
+def test_capture_without_trajectory_has_no_reference_free_scores_and_no_errors(tmp_path, rng):
+    # the events cannot be mapped to the sphere without poses: the metrics do not apply (not metric errors,
+    # which would be scored again on every run and fail --strict)
+    from benchmark.harness import run_benchmark
+
+    ds = tmp_path / "ds"
+    capture_scene(write_text(tmp_path / "rec.txt", rng), ds, size=(W, H))
+    for k in range(2):
+        r = run_benchmark("gray", ds, metrics=["e_align", "js_divergence"], out_dir=tmp_path / "res")
+        rec = r.records["rec"]
+        assert rec["status"] == "ok" and rec["metrics"] == {} and not rec.get("metric_errors")
+        assert r.summary["metric_failures"] == {} and r.summary["counts"]["rescored"] == 0
+    assert r.summary["counts"]["skipped"] == 1  # the second run kept the first one's result
+
+
 def test_capture_dataset_grows_refuses_duplicates_and_generated_datasets(tmp_path, rng):
     ds = tmp_path / "ds"
     capture_scene(ecd_folder(tmp_path / "a", rng), ds, sensor=None, size=(W, H))
@@ -284,6 +332,13 @@ def test_capture_dataset_grows_refuses_duplicates_and_generated_datasets(tmp_pat
     (other / "notes.txt").write_text("x")
     with pytest.raises(PanoScanError, match="not a capture dataset"):
         capture_scene(tmp_path / "a", other, size=(W, H))
+    # a capture dataset's own entries without a manifest yet (an import under way, or one that stopped
+    # before writing it) are not a foreign folder
+    fresh = tmp_path / "fresh"
+    (fresh / "scenes").mkdir(parents=True)
+    (fresh / "scenes" / "b.h5.partial").write_bytes(b"")
+    (fresh / ".capture.lock").write_text("")
+    assert capture_scene(tmp_path / "a", fresh, size=(W, H)).path == fresh / "scenes" / "a.h5"
     with pytest.raises(PanoScanError, match="scene id"):
         capture_scene(tmp_path / "a", tmp_path / "ds3", size=(W, H), scene_id="../x")
 

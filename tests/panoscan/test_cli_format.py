@@ -157,6 +157,15 @@ def _dataset(tmp_path: Path, n: int = 3) -> Path:
 
 def test_validate_dataset_folder(tmp_path, capsys):
     root = _dataset(tmp_path)
+    # the failed scene makes the dataset incomplete (bench refuses it): one problem, with its error
+    assert main(["validate", str(root)]) == 1
+    out = capsys.readouterr().out
+    assert "incomplete: 1 failed (e.g. scene-0099: RuntimeError: boom)" in out
+    assert "3 scene file(s) checked: 1 problem(s)" in out
+    manifest = json.loads((root / "manifest.json").read_text())
+    manifest["scenes"].pop("scene-0099")
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    (root / "splits" / "test.txt").write_text("".join(f"{s}\n" for s in manifest["scenes"]))
     assert main(["validate", str(root)]) == 0
     assert "3 scene file(s) checked: all valid" in capsys.readouterr().out
 

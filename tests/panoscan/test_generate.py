@@ -418,6 +418,18 @@ def test_dry_run_estimates_only_what_is_left(tmp_path, capsys):
     assert "another config" in capsys.readouterr().err
 
 
+def test_a_complete_record_without_its_file_is_redone(tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "2", "--quiet"]) == 0
+    (out / "scenes" / f"{scene_id(1)}.h5").unlink()
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "2", "--dry-run", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["pending"] == 1
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "2", "--json"]) == 0
+    cap = capsys.readouterr()
+    assert f"REDONE {scene_id(1)}" in cap.err and "file is missing" in cap.err
+    assert json.loads(cap.out)["done"] == 1 and main(["validate", str(out), "-q"]) == 0
+
+
 def test_out_that_is_a_file_is_refused(tmp_path, capsys):
     target = tmp_path / "a_file"
     target.write_text("not a folder")
@@ -521,7 +533,7 @@ def test_validate_reports_an_unfinished_dataset_once(tiny_dataset, tmp_path, cap
     assert main(["validate", str(ds)]) == 1
     out = capsys.readouterr().out
     lines = [ln for ln in out.splitlines() if ln.strip() and "checked" not in ln]
-    assert len(lines) == 1 and "incomplete: 2 of the 4 planned scenes are not generated yet" in lines[0]
+    assert len(lines) == 1 and "incomplete: of the 4 planned scenes, 2 are not generated yet" in lines[0]
     assert "rerun `panoscan generate" in lines[0]
     with (ds / "splits" / "train.txt").open("a") as fh:
         fh.write("scene_000099\n")
@@ -533,7 +545,13 @@ def test_validate_reports_an_unfinished_dataset_once(tiny_dataset, tmp_path, cap
     shutil.rmtree(ds / "scenes")
     (ds / "splits" / "train.txt").write_text("".join(f"{scene_id(i)}\n" for i in (1, 2, 3)))
     assert main(["validate", str(ds)]) == 1
-    assert "incomplete: 4 of the 4 planned scenes" in capsys.readouterr().out
+    assert "incomplete: of the 4 planned scenes, 4 are not generated yet" in capsys.readouterr().out
+    # a finished run whose scenes failed is incomplete too (bench refuses it), with the error shown
+    manifest["scenes"] = {scene_id(i): {"scene_id": scene_id(i), "index": i, "split": "train", "status": "failed",
+                                        "error": "RuntimeError: boom"} for i in range(4)}
+    (ds / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["validate", str(ds)]) == 1
+    assert "4 failed (e.g. scene_000000: RuntimeError: boom)" in capsys.readouterr().out
 
 
 def test_bad_names_fail_before_anything_is_written(tmp_path, capsys):

@@ -263,7 +263,10 @@ def test_one_prefiltered_level_when_the_pitch_spread_is_small():
     general = RemapRenderer()
     general._plain_rows = False
     np.testing.assert_array_equal(general.render(pano, narrow, R), a)  # the one-sample loop changes nothing
-    np.testing.assert_array_equal(one.render(pano, wide, R), per_pixel.render(pano, wide, R))
+    # the wide camera takes the per-pixel path in both: equal up to the float32 rounding of a row that one
+    # takes through the vectorised two-sample loop and the other through the general one (seen once in a
+    # full suite run: 21 pixels of one row, 1.9e-7 apart); the one-level path differs by ~1e-5 and more
+    np.testing.assert_allclose(one.render(pano, wide, R), per_pixel.render(pano, wide, R), rtol=0, atol=1e-6)
     with pytest.raises(PanoScanError, match="lod_spread must be >= 0"):
         RemapRenderer(lod_spread=-1.0)
 
