@@ -297,14 +297,7 @@ def metric_table(runs: list[Run], kind: str) -> Table | None:
     notes = [f"mean ± std over the scenes each method reconstructed; scenes ok counted against the split's "
              f"{len(split_ids)} scene{'s' if len(split_ids) != 1 else ''}; best in each column (among the runs that cover the split) marked by the "
              "metric's direction (↑ higher is better, ↓ lower is better)"]
-    note = poses_note(runs)
-    if note:
-        notes.append(note)
-    notes += _partial_note(runs, split_ids)
-    gone = missing_from_dataset(runs)
-    if gone:
-        notes.append(f"{len(gone)} scene(s) of the split are missing from the dataset for every run (not generated: "
-                     f"{', '.join(gone[:5])}{', ...' if len(gone) > 5 else ''}); counts and ranking leave them out")
+    notes += _run_notes(runs, split_ids)
     if any(r[i].value is None for r in rows for i in range(1, len(names) + 1)):
         notes.append("–: no value (the metric was not requested for that run, does not apply to its scenes, "
                      "or failed or was undefined on all of them)")
@@ -339,6 +332,18 @@ def poses_note(runs: list[Run]) -> str | None:
                 "not ground truth")
     return (f"† uses the scenes' stored poses: ground truth, except on {len(sids)} real capture(s) where "
             "they are IMU-derived estimates")
+
+
+def _run_notes(runs: list[Run], split_ids: list[str]) -> list[str]:
+    """The notes every table of a group carries: the dagger, partial runs, scenes the dataset lacks."""
+    note = poses_note(runs)
+    notes = [note] if note else []
+    notes += _partial_note(runs, split_ids)
+    gone = missing_from_dataset(runs)
+    if gone:
+        notes.append(f"{len(gone)} scene(s) of the split are missing from the dataset for every run (not generated: "
+                     f"{', '.join(gone[:5])}{', ...' if len(gone) > 5 else ''}); counts and ranking leave them out")
+    return notes
 
 
 def _failure_notes(runs: list[Run]) -> list[str]:
@@ -404,14 +409,7 @@ def timing_table(runs: list[Run]) -> Table | None:
              "to the final panorama (set-up such as loading weights not included); peak memory = the largest "
              "resident set of the method's process (max over scenes); timings depend on the machine "
              "recorded in each summary"]
-    note = poses_note(runs)
-    if note:
-        notes.append(note)
-    notes += _partial_note(runs, split_ids)
-    gone = missing_from_dataset(runs)
-    if gone:
-        notes.append(f"{len(gone)} scene(s) of the split are missing from the dataset for every run (not generated: "
-                     f"{', '.join(gone[:5])}{', ...' if len(gone) > 5 else ''}); counts and ranking leave them out")
+    notes += _run_notes(runs, split_ids)
     prov = provenance_line(runs)
     return Table(key="timing", title="Run time and memory", dataset=ds, columns=columns, rows=rows,
                  notes=notes + [prov], split=split, alignment=alignment, provenance=prov)
