@@ -161,13 +161,6 @@ class Dataset:
         return {"name": self.name, "data_dir": str(self.root.resolve()),
                 "config_hash": self.manifest.get("config_hash"), "created": self.manifest.get("created")}
 
-    def generate_command(self) -> str | None:
-        """The last ``panoscan generate`` command the manifest records, if any."""
-        runs = self.manifest.get("runs")
-        if isinstance(runs, list) and runs and isinstance(runs[-1], dict) and runs[-1].get("command"):
-            return str(runs[-1]["command"])
-        return None
-
 
 def open_dataset(data_dir: str | Path) -> Dataset:
     """Open a dataset folder (its name: the manifest's ``name``, else the folder's name).
@@ -291,16 +284,13 @@ def _method_fields(method: dict[str, Any]) -> dict[str, Any]:
     return {"method": method["name"], "version": method["version"], "config": method["config"]}
 
 
-def run_key(method: dict[str, Any], alignment: str, metrics: Sequence[str] | Mapping[str, Mapping[str, Any]]) -> str:
+def run_key(method: dict[str, Any], alignment: str, specs: Mapping[str, Mapping[str, Any]]) -> str:
     """The rerun key: a hash of method name, version, configuration, alignment and metric set.
 
-    ``metrics`` is the metric names, or their specs (:func:`metric_specs`): then a metric whose ``version``
-    is not "1" enters as ``name@version``, so a changed metric makes stored results score again.
+    ``specs`` are the metrics' (:func:`metric_specs`); a metric whose ``version`` is not "1" enters as
+    ``name@version``, so a changed metric makes stored results score again.
     """
-    if isinstance(metrics, Mapping):
-        names = [n if str(spec.get("version", "1")) == "1" else f"{n}@{spec['version']}" for n, spec in metrics.items()]
-    else:
-        names = list(metrics)
+    names = [n if str(spec.get("version", "1")) == "1" else f"{n}@{spec['version']}" for n, spec in specs.items()]
     return _key({**_method_fields(method), "alignment": alignment, "metrics": sorted(names)})
 
 
@@ -736,7 +726,9 @@ def _check_threads(threads: Any) -> int | None:
 def _refuse_incomplete(ds: Dataset, split: str, ids: list[str], missing: list[str]) -> PanoScanError:
     """The error for chosen scenes that the dataset lacks (an interrupted or failed generate)."""
     shown = ", ".join(missing[:5]) + (f", ... ({len(missing)} in all)" if len(missing) > 5 else "")
-    cmd = ds.generate_command()
+    from panoscan.generate import last_command
+
+    cmd = last_command(ds.manifest)
     again = f"rerun `{cmd}`" if cmd else "rerun the `panoscan generate` command that made it"
     n_ok = len(ids) - len(missing)
     only = (f", or pass --complete-only (complete_only=True) to bench only the {n_ok} complete "

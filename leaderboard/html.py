@@ -344,14 +344,19 @@ def check_scenes(runs: list[Run], scenes: list[str]) -> None:
                                    f"scenes: {shown or 'none'})")
 
 
-def _dataset_checksums(data_dir: Path, scene_ids: list[str]) -> tuple[str, dict[str, str | None]]:
-    """(the dataset's name, scene id -> sha256 of its file or None when absent) of a dataset folder."""
+def _dataset_checksums(data_dir: Path, scene_ids: list[str], results_root: Path
+                       ) -> tuple[str, dict[str, str | None]]:
+    """(the dataset's name, scene id -> sha256 of its file or None when absent) of a dataset folder.
+
+    Hashes the bench run computed (for scene files whose manifest lists none) come from its cache in
+    ``results_root/.cache/<dataset>/checksums.json``, so a page does not hash every scene file again.
+    """
     from benchmark.harness import open_dataset, scene_checksums
 
     ds = open_dataset(data_dir)
     present = [sid for sid in scene_ids if ds.scene_path(sid).is_file()]
     sums: dict[str, str | None] = dict.fromkeys(scene_ids)
-    sums.update(scene_checksums(ds, present))
+    sums.update(scene_checksums(ds, present, results_root / ".cache" / ds.name / "checksums.json"))
     return ds.name, sums
 
 
@@ -373,7 +378,7 @@ def check_data_dir(runs: list[Run], data_dir: str | Path, scenes: list[str]) -> 
     ids: list[str] = []
     for r in runs:
         ids += [s for s in (scenes or r.scenes) if s in r.per_scene and s not in ids]
-    name, sums = _dataset_checksums(Path(data_dir), ids)
+    name, sums = _dataset_checksums(Path(data_dir), ids, runs[0].scenes_dir.parent.parent)
     used: list[tuple[str, str, str]] = []
     for key in sorted({r.group for r in runs}):
         group = [r for r in runs if r.group == key]

@@ -308,11 +308,6 @@ def metric_table(runs: list[Run], kind: str) -> Table | None:
                  notes=notes + [prov], split=split, alignment=alignment, provenance=prov)
 
 
-def _scene_poses(rec: dict[str, Any]) -> str | None:
-    """What a scene's stored poses were ("ground_truth", "estimate", "none"), from a summary's or a result's record."""
-    return rec.get("poses") or (rec.get("scene") or {}).get("poses")
-
-
 def poses_note(runs: list[Run]) -> str | None:
     """The dagger's footnote: the marked methods read the scenes' stored poses; what those poses are.
 
@@ -322,12 +317,11 @@ def poses_note(runs: list[Run]) -> str | None:
     marked = [r for r in runs if r.uses_gt_poses]
     if not marked:
         return None
-    recs = [rec for r in marked for rec in r.per_scene.values()]
-    n_est = sum(1 for rec in recs if _scene_poses(rec) == "estimate")
-    if not n_est:
+    recs = [(sid, rec) for r in marked for sid, rec in r.per_scene.items()]
+    sids = {sid for sid, rec in recs if rec.get("poses") == "estimate"}  # a summary's per-scene record
+    if not sids:
         return "† uses ground-truth poses"
-    sids = {sid for r in marked for sid, rec in r.per_scene.items() if _scene_poses(rec) == "estimate"}
-    if n_est == len(recs):
+    if all(rec.get("poses") == "estimate" for _, rec in recs):
         return ("† uses the scenes' stored poses, which here are IMU-derived estimates (real captures), "
                 "not ground truth")
     return (f"† uses the scenes' stored poses: ground truth, except on {len(sids)} real capture(s) where "

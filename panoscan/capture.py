@@ -15,7 +15,6 @@ and scene files are written under a temporary name and renamed when complete (:c
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import os
 import re
@@ -36,9 +35,11 @@ __all__ = ["CaptureConfig", "CaptureInputs", "CaptureResult", "MANIFEST_KIND", "
 MANIFEST_KIND = "panoscan-capture"
 #: Manifest schema of capture datasets.
 MANIFEST_SCHEMA_VERSION = 1
-SPLITS: tuple[str, ...] = ("train", "val", "test")
 #: ``trajectory_source.kind`` values written by :func:`capture_scene`.
 TRAJECTORY_KINDS: tuple[str, ...] = ("imu_constant_angular_velocity", "imu_gyro_integrated")
+#: The splits of panoscan.generate.SPLITS (not imported from there: the CLI's parser reads this module, and
+#: panoscan.generate costs every command ~60 ms to import).
+SPLITS: tuple[str, ...] = ("train", "val", "test")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _EVENT_NAMES = ("events.txt", "events.h5", "events.hdf5", "events.npy")
 
@@ -67,12 +68,11 @@ class CaptureConfig:
     trajectory_is_gt: bool = False
 
     def __post_init__(self) -> None:
-        from panoscan.readers import T_UNITS
+        from panoscan.readers import _check_t_unit
 
         if self.split not in SPLITS:
             raise unknown_name("split", self.split, list(SPLITS))
-        if self.t_unit not in T_UNITS:
-            raise unknown_name("time unit (--t-unit)", self.t_unit, list(T_UNITS))
+        _check_t_unit(self.t_unit)
         if not (math.isfinite(self.trajectory_rate_hz) and self.trajectory_rate_hz >= 1000):
             raise PanoScanError(f"trajectory_rate_hz must be >= 1000, got {self.trajectory_rate_hz}")
         if not 0 < self.nominal_hfov_deg < 180:
@@ -169,10 +169,9 @@ def default_pano_shape(camera: Any, pano_height: int | None = None) -> tuple[int
     return h, 2 * h
 
 
-def _resolve_camera(rec: Any, *, calib: Path | None, sensor: str | None, size: tuple[int, int] | None,
-                    config: CaptureConfig, where: str) -> tuple[Any, str, str]:
-    """(camera, sensor name, calibration_source)."""
-    from panoscan.format import file_sha256
+def _resolve_camera(rec: Any, *, calib: Path | None, calib_sha: str | None, sensor: str | None,
+                    size: tuple[int, int] | None, config: CaptureConfig, where: str) -> tuple[Any, str, str]:
+    """(camera, sensor name, calibration_source); ``calib_sha`` is the calibration file's sha256."""
     from panoscan.geometry import Camera
     from panoscan.readers import read_calibration
 
@@ -193,7 +192,7 @@ def _resolve_camera(rec: Any, *, calib: Path | None, sensor: str | None, size: t
                             f"{'--sensor ' + sensor if sensor else '--size'} gives {wh[0]} x {wh[1]}")
     if calib is not None:
         camera = read_calibration(calib, wh[0], wh[1])
-        source = f"file {calib} (sha256 {file_sha256(calib)})"
+        source = f"file {calib} (sha256 {calib_sha})"
     elif preset is not None:
         camera, source = preset, f"preset {sensor}"
     else:
@@ -236,10 +235,9 @@ def load_capture_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any] | N
             raise PanoScanError(f"{out}: exists and is not a capture dataset (no manifest.json; holds "
                                 f"{', '.join(sorted(others)[:5])}); give a new or empty folder")
         return None
-    try:
-        manifest = json.loads(man.read_text())
-    except (OSError, ValueError) as exc:
-        raise PanoScanError(f"{man}: not a readable manifest ({' '.join(str(exc).split())})") from None
+    from panoscan.generate import load_manifest
+
+    manifest = load_manifest(out)
     kind = manifest.get("kind") if isinstance(manifest, dict) else None
     if kind != MANIFEST_KIND:
         what = "a generated (synthetic) dataset" if kind == "panoscan-dataset" else f"a dataset of kind {kind!r}"
@@ -267,12 +265,6 @@ def _locked(out: Path) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def capture_card_text(manifest: dict[str, Any]) -> str:
     """DATASET.md of a capture dataset: what it is and one row per scene."""
     recs = [r for r in manifest.get("scenes", {}).values() if isinstance(r, dict)]
@@ -298,16 +290,18 @@ def capture_card_text(manifest: dict[str, Any]) -> str:
 
 
 def _save_dataset(out: Path, manifest: dict[str, Any]) -> Path:
+    from panoscan.generate import _atomic_text, _write_json_atomic
+
     (out / "splits").mkdir(parents=True, exist_ok=True)
     recs = manifest["scenes"]
     manifest["counts"] = {s: sum(1 for r in recs.values() if r.get("split") == s and r.get("status") == "complete")
                           for s in SPLITS}
     for s in SPLITS:
         ids = [sid for sid, r in recs.items() if r.get("split") == s and r.get("status") == "complete"]
-        _write_atomic(out / "splits" / f"{s}.txt", "".join(f"{i}\n" for i in ids))
+        _atomic_text(out / "splits" / f"{s}.txt", "".join(f"{i}\n" for i in ids))
     path = out / "manifest.json"
-    _write_atomic(path, json.dumps(manifest, indent=1, default=str))
-    _write_atomic(out / "DATASET.md", capture_card_text(manifest))
+    _write_json_atomic(path, manifest)
+    _atomic_text(out / "DATASET.md", capture_card_text(manifest))
     return path
 
 
@@ -368,8 +362,9 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
     load_capture_manifest(out)  # refuse a generated dataset before reading anything
     where = str(inputs.events)
     rec = read_events(inputs.events, t_unit=config.t_unit)
-    camera, sensor_name, cal_source = _resolve_camera(rec, calib=inputs.calib, sensor=sensor, size=size,
-                                                      config=config, where=where)
+    calib_sha = file_sha256(inputs.calib) if inputs.calib is not None else None
+    camera, sensor_name, cal_source = _resolve_camera(rec, calib=inputs.calib, calib_sha=calib_sha, sensor=sensor,
+                                                      size=size, config=config, where=where)
     _check_bounds(rec.events, camera.width, camera.height, where)
     notes: list[str] = [f"picked {k} {v}" for k, v in inputs.found.items() if k != "events"]
     if rec.resorted:
@@ -379,7 +374,7 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
     if inputs.angular_velocity is not None:
         av = read_angular_velocity(inputs.angular_velocity, t_unit=config.t_unit, t_offset_us=rec.t_offset_us)
         traj = integrate_angular_velocity(av, rec.duration_us, rate_hz=config.trajectory_rate_hz)
-        kind = "imu_constant_angular_velocity" if av.kind == "constant" else "imu_gyro_integrated"
+        kind = TRAJECTORY_KINDS[0] if av.kind == "constant" else TRAJECTORY_KINDS[1]
         traj_source = {
             "kind": kind, "ground_truth": bool(config.trajectory_is_gt), "rotation_only": True,
             "path": str(inputs.angular_velocity.resolve()), "sha256": file_sha256(inputs.angular_velocity),
@@ -396,7 +391,7 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
               "format": rec.format, "layout": rec.layout, "t_unit": rec.t_unit,
               "polarity_encoding": rec.polarity_encoding}
     if inputs.calib is not None:
-        source["calibration"] = {"path": str(inputs.calib.resolve()), "sha256": file_sha256(inputs.calib)}
+        source["calibration"] = {"path": str(inputs.calib.resolve()), "sha256": calib_sha}
     attrs = capture_attrs(scene_id=sid, split=config.split, sensor=sensor_name, calibration_source=cal_source,
                           source=source, pano_shape=pano, t_offset_us=rec.t_offset_us, command=command,
                           trajectory_source=traj_source,

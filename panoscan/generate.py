@@ -29,7 +29,7 @@ from panoscan.provenance import provenance
 __all__ = [
     "MANIFEST_SCHEMA_VERSION", "SPLITS", "GenerateConfig", "PRESETS", "preset_config", "scene_id",
     "scene_split", "scene_seeds", "resolve_sensor", "make_scene", "generate", "GenerateReport",
-    "load_manifest", "config_hash", "pending_indices", "scene_record",
+    "load_manifest", "last_command", "config_hash", "pending_indices", "scene_record", "draw_scan",
 ]
 
 MANIFEST_SCHEMA_VERSION = 1
@@ -199,6 +199,13 @@ def scene_seeds(seed: int, index: int) -> dict[str, Any]:
     }
 
 
+def draw_scan(cfg: GenerateConfig, rng: np.random.Generator) -> Any:
+    """The scan ``cfg`` draws from ``rng`` (a scene's is ``scene_seeds(seed, index)["scan"]``)."""
+    from panoscan.trajectories import sample_scan
+
+    return sample_scan(cfg.scan, rng, rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
+
+
 def scene_split(cfg: GenerateConfig, index: int) -> str:
     """The split of scene ``index``: test for the first ``n_test``, else a seeded coin for val."""
     if index < cfg.n_test:
@@ -289,10 +296,8 @@ def preflight(cfg: GenerateConfig) -> None:
 
     A typo then fails once, with the known names, instead of once per scene.
     """
-    from panoscan.trajectories import sample_scan
-
     resolve_sensor(cfg.sensor)
-    sample_scan(cfg.scan, np.random.default_rng(0), rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
+    draw_scan(cfg, np.random.default_rng(0))
     simulator_config(cfg, np.random.default_rng(0))
     _renderer(cfg)
     source = _source(cfg)
@@ -359,7 +364,6 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     from panoscan.execution import check_interrupt
     from panoscan.format import SceneWriter, file_sha256
     from panoscan.geometry import coverage_mask
-    from panoscan.trajectories import sample_scan
     from renderers.gt import gt_luma
     from renderers.sampling import plan_render_times
     from simulator import EventSimulator
@@ -374,7 +378,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     camera = resolve_sensor(cfg.sensor)
     t0 = stages.add("setup", t0)
 
-    traj = sample_scan(cfg.scan, seeds["scan"], rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
+    traj = draw_scan(cfg, seeds["scan"])
     t0 = stages.add("scan", t0)
 
     pano, lum, scaled = _scene_panorama(cfg, source, camera, traj, index, seeds["source"])
@@ -486,6 +490,14 @@ def load_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
         raise PanoScanError(f"{path}: not a readable manifest ({exc}); move it away to start anew") from None
 
 
+def last_command(manifest: Any) -> str | None:
+    """The command of a dataset manifest's last run (``runs[-1].command``), None when it records none."""
+    runs = manifest.get("runs") if isinstance(manifest, dict) else None
+    if isinstance(runs, list) and runs and isinstance(runs[-1], dict) and runs[-1].get("command"):
+        return str(runs[-1]["command"])
+    return None
+
+
 def _write_json_atomic(path: Path, data: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=1, sort_keys=False, default=str))
@@ -511,23 +523,21 @@ def _adopt(path: Path, cfg: GenerateConfig, index: int, known: dict[str, Any] | 
         if known["sha256"] == sha:
             return known, ""
         return None, f"checksum {sha[:12]}... differs from manifest.json's {str(known['sha256'])[:12]}..."
-    problems = validate(path)
-    if problems:
-        return None, f"not a valid scene file ({problems[0]}{f' and {len(problems) - 1} more' if len(problems) > 1 else ''})"
     try:
-        with Scene(path) as sc:  # renamed into place only when complete: check it is ours
+        with Scene(path) as sc:  # renamed into place only when complete: check it is ours (cheap) first
             attrs = sc.attrs
             if attrs.get("config_hash") != config_hash(cfg) or int(attrs.get("scene_index", -1)) != index:
                 return None, "made by another config or for another index"
-            n_events = int(sc.num_events)
-            n_pos = sum(int(np.count_nonzero(sc.read_field("p", i0, min(i0 + (1 << 22), n_events)) > 0))
-                        for i0 in range(0, n_events, 1 << 22))
     except Exception as exc:  # noqa: BLE001 - an unreadable file is simply redone
         return None, f"unreadable ({type(exc).__name__}: {exc})"
-    from panoscan.trajectories import sample_scan
-
-    traj = sample_scan(cfg.scan, scene_seeds(cfg.seed, index)["scan"], rate_hz=cfg.trajectory_rate_hz,
-                       **dict(cfg.scan_overrides))
+    problems = validate(path)
+    if problems:
+        return None, f"not a valid scene file ({problems[0]}{f' and {len(problems) - 1} more' if len(problems) > 1 else ''})"
+    with Scene(path) as sc:  # valid: the counts the record needs
+        n_events = int(sc.num_events)
+        n_pos = sum(int(np.count_nonzero(sc.read_field("p", i0, min(i0 + (1 << 22), n_events)) > 0))
+                    for i0 in range(0, n_events, 1 << 22))
+    traj = draw_scan(cfg, scene_seeds(cfg.seed, index)["scan"])
     rec = scene_record(index, scene_split(cfg, index), path, sha, n_events=n_events, n_pos=n_pos, traj=traj,
                        frames=int(attrs.get("frames_rendered", 0)), panorama=str((attrs.get("source") or {}).get("id")),
                        thresholds=_thresholds(attrs.get("simulator") or {}))
@@ -734,11 +744,9 @@ def _progress(total: int, enabled: bool) -> Any:
 
 def iter_expected_frames(cfg: GenerateConfig, indices: list[int]) -> Iterator[int]:
     """The planned frame count of each scene (drawing its scan only; nothing is rendered)."""
-    from panoscan.trajectories import sample_scan
     from renderers.sampling import plan_render_times
 
     camera = resolve_sensor(cfg.sensor)
     for index in indices:
-        traj = sample_scan(cfg.scan, scene_seeds(cfg.seed, index)["scan"], rate_hz=cfg.trajectory_rate_hz,
-                           **dict(cfg.scan_overrides))
+        traj = draw_scan(cfg, scene_seeds(cfg.seed, index)["scan"])
         yield int(len(plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)))

@@ -301,7 +301,7 @@ def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str
             tiles.append(_label(_fit(_to_u8(g), tile_w), f"frame t={t / 1e6:.2f}s"))
         hmax = max(t.shape[0] for t in tiles)
         tiles = [np.vstack([t, np.zeros((hmax - t.shape[0], t.shape[1], 3), np.uint8)]) for t in tiles]
-        panels.append(_pad_to(np.hstack(tiles), width))
+        panels.append(np.hstack(tiles))
         names.append("frames")
     if q is not None:
         from panoscan.trajectories import trajectory_angles

@@ -245,10 +245,8 @@ def _times_us(t: np.ndarray, unit: str, where: str) -> np.ndarray:
                                 f"{float(np.abs(t).max()):.9g} {unit}: store t as float64 or integer microseconds")
     if unit == "s":
         return np.rint(t.astype(np.float64) * 1e6).astype(np.int64)
-    if t.dtype.kind == "f":
-        if np.any(t != np.round(t)):
-            raise PanoScanError(f"{where}: t has fractions of a microsecond; if t is in seconds pass --t-unit s")
-        return t.astype(np.int64)
+    if t.dtype.kind == "f" and np.any(t != np.round(t)):
+        raise PanoScanError(f"{where}: t has fractions of a microsecond; if t is in seconds pass --t-unit s")
     return t.astype(np.int64)
 
 
@@ -340,9 +338,6 @@ def read_text_events(path: str | os.PathLike[str], *, t_unit: str = "auto",
             if arr.shape[1] != 4:
                 raise PanoScanError(f"{p}: line {no0}: {arr.shape[1]} columns, expected 4 (t x y p)")
             where = f"{p}: lines {no0}..{block[-1][0]}"
-            if unit == "us" and not np.all(arr[:, 0] == np.round(arr[:, 0])):
-                raise PanoScanError(f"{where}: t has fractions of a microsecond; if t is in seconds pass "
-                                    "--t-unit s")
             parts["t"].append(_times_us(arr[:, 0], unit, where))
             parts["x"].append(_coords(arr[:, 1], "x", where))
             parts["y"].append(_coords(arr[:, 2], "y", where))
@@ -662,9 +657,11 @@ def integrate_angular_velocity(av: AngularVelocity, t_end_us: int, *, rate_hz: f
     # each interval between breakpoints omega is the latest sample at or before its start
     bp = np.union1d(t, ts[(ts > 0) & (ts < t[-1])])
     idx = np.clip(np.searchsorted(ts, bp[:-1], side="right") - 1, 0, len(ts) - 1)
-    inc = rotvec_to_quat(om[idx] * (np.diff(bp) * 1e-6)[:, None])
     q = np.empty((len(bp), 4))
     q[0] = (1.0, 0.0, 0.0, 0.0)
-    for k in range(1, len(bp)):
-        q[k] = quat_multiply(q[k - 1], inc[k - 1])
+    q[1:] = rotvec_to_quat(om[idx] * (np.diff(bp) * 1e-6)[:, None])
+    s = 1  # inclusive prefix product q[k] = inc[0] ... inc[k-1]: log2(N) vectorised steps (associative)
+    while s < len(q):
+        q[s:] = quat_multiply(q[:-s], q[s:])
+        s *= 2
     return t, quat_normalize(q[np.searchsorted(bp, t)])

@@ -115,8 +115,9 @@ def _dataset(folder: Path, checksum: bool) -> tuple[list[Any], int]:
                     problems.append(Problem(str(sp), f"line {line_no}",
                                             f"{sid!r} is in split {rec.get('split')!r} in manifest.json"))
     if not_yet or failed_ids:
-        runs = manifest.get("runs") if isinstance(manifest, dict) else None
-        cmd = runs[-1].get("command") if isinstance(runs, list) and runs and isinstance(runs[-1], dict) else None
+        from panoscan.generate import last_command
+
+        cmd = last_command(manifest)
         parts = [f"{len(not_yet)} are not generated yet (e.g. {min(not_yet)})"] if not_yet else []
         if failed_ids:
             err = str(records[min(failed_ids)].get("error") or "?").splitlines()[0][:200]

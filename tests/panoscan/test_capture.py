@@ -497,20 +497,21 @@ def test_sensor_images_and_rate_are_exact():
 
 
 # ------------------------------------------------------------------------------------------ real data
-@pytest.fixture(scope="module")
-def ecd_root(shared_data) -> Path:
-    root = shared_data / "events" / "ecd_rotation"
+def _events_dir(shared_data: Path, name: str) -> Path:
+    root = shared_data / "events" / name
     if not root.is_dir():
         pytest.skip(f"{root} not present")
     return root
+
+
+@pytest.fixture(scope="module")
+def ecd_root(shared_data) -> Path:
+    return _events_dir(shared_data, "ecd_rotation")
 
 
 @pytest.fixture(scope="module")
 def formats_root(shared_data) -> Path:
-    root = shared_data / "events" / "formats"
-    if not root.is_dir():
-        pytest.skip(f"{root} not present")
-    return root
+    return _events_dir(shared_data, "formats")
 
 
 @pytest.mark.parametrize("clip", sorted(ECD_CLIPS))
