@@ -152,8 +152,8 @@ class Reconstruction:
                 raise ReconstructionError(f"trajectory shapes t {t_us.shape}, q {q.shape}: expected (N,), (N, 4)")
             if not np.issubdtype(t_us.dtype, np.integer):
                 raise ReconstructionError(f"trajectory t_us dtype is {t_us.dtype}, expected int64 microseconds")
-            if np.any(np.diff(t_us) < 0):
-                raise ReconstructionError("trajectory t_us is not sorted")
+            if np.any(np.diff(t_us.astype(np.int64)) <= 0):  # the rule of every trajectory (metrics, slerp): one pose a time
+                raise ReconstructionError("trajectory t_us must be strictly increasing (no repeated times)")
             norms = np.linalg.norm(q, axis=1) if q.size else np.ones(0)
             if not np.all(np.isfinite(q)) or np.any(np.abs(norms - 1) > 1e-3):
                 raise ReconstructionError("trajectory q must be finite unit quaternions (w, x, y, z)")
