@@ -85,6 +85,7 @@ from benchmark._worker import peak_rss_mb
 from benchmark.api import Reconstruction, check_requires
 from panoscan import registry
 from panoscan.config import apply_overrides, to_dict
+from panoscan.dataset import SPLITS, Dataset, open_dataset, read_json, scene_checksums
 from panoscan.errors import PanoScanError, UnknownNameError, did_you_mean, unknown_name
 from panoscan.provenance import provenance
 
@@ -101,131 +102,9 @@ SUMMARY_SCHEMA_VERSION = 3
 ALIGNMENTS: tuple[str, ...] = ("none", "affine", "histogram")
 #: Panorama shape for scenes without a ground-truth panorama and without a ``pano_shape`` attribute.
 DEFAULT_PANO_SHAPE = (512, 1024)
-SPLITS: tuple[str, ...] = ("train", "val", "test")
 #: Seconds a child may take to start (interpreter and imports) before it counts as failed to start.
 START_LIMIT_S = 300.0
 _SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+@-]*$")
-
-
-# ----------------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Dataset:
-    """A dataset folder (docs/FORMAT.md): ``manifest.json``, ``splits/<split>.txt``, ``scenes/<id>.h5``."""
-
-    root: Path
-    name: str
-    manifest: dict[str, Any]
-
-    def split(self, split: str) -> list[str]:
-        """The scene ids of a split, in file order.
-
-        Raises:
-            PanoScanError: the split file is missing.
-        """
-        path = self.root / "splits" / f"{split}.txt"
-        if not path.is_file():
-            have = sorted(p.stem for p in (self.root / "splits").glob("*.txt"))
-            raise PanoScanError(f"{self.root}: no split {split!r} ({path} missing; splits here: "
-                                f"{', '.join(have) or 'none'})")
-        ids = [ln.strip() for ln in path.read_text().splitlines()]
-        return [i for i in ids if i and not i.startswith("#")]
-
-    def scene_path(self, scene_id: str) -> Path:
-        """Where a scene's file lives."""
-        return self.root / "scenes" / f"{scene_id}.h5"
-
-    def scene_record(self, scene_id: str) -> dict[str, Any] | None:
-        """The manifest's record of a scene (``status``, ``sha256``, ...), None when it lists none."""
-        scenes = self.manifest.get("scenes")
-        rec = scenes.get(scene_id) if isinstance(scenes, dict) else None
-        return rec if isinstance(rec, dict) else None
-
-    def incomplete(self, scene_ids: Sequence[str]) -> list[str]:
-        """The scenes of ``scene_ids`` that are not complete, in order.
-
-        A scene is not complete when its file is missing or, when the manifest tracks each scene's status
-        (``panoscan generate`` does), when the manifest does not list it as ``complete``.
-        """
-        scenes = self.manifest.get("scenes")
-        tracked = isinstance(scenes, dict) and any(isinstance(r, dict) and "status" in r for r in scenes.values())
-        out = []
-        for sid in scene_ids:
-            if not self.scene_path(sid).is_file():
-                out.append(sid)
-            elif tracked and (self.scene_record(sid) or {}).get("status") != "complete":
-                out.append(sid)
-        return out
-
-    def identity(self) -> dict[str, Any]:
-        """What identifies the dataset in results: name, folder, the manifest's config hash and date."""
-        return {"name": self.name, "data_dir": str(self.root.resolve()),
-                "config_hash": self.manifest.get("config_hash"), "created": self.manifest.get("created")}
-
-
-def open_dataset(data_dir: str | Path) -> Dataset:
-    """Open a dataset folder (its name: the manifest's ``name``, else the folder's name).
-
-    Raises:
-        PanoScanError: the folder, its ``scenes/`` or ``splits/`` is missing, or the manifest is not JSON.
-    """
-    root = Path(data_dir)
-    if root.exists() and not root.is_dir():
-        raise PanoScanError(f"{root} is not a folder (give the dataset folder, which holds manifest.json, "
-                            "splits/ and scenes/)")
-    if not root.is_dir():
-        raise PanoScanError(f"dataset folder {root} does not exist")
-    for sub in ("scenes", "splits"):
-        if not (root / sub).is_dir():
-            raise PanoScanError(f"{root}: not a PanoScan dataset (no {sub}/ folder; expected manifest.json, "
-                                f"splits/{{train,val,test}}.txt, scenes/<id>.h5)")
-    manifest: dict[str, Any] = {}
-    mpath = root / "manifest.json"
-    if mpath.is_file():
-        try:
-            manifest = json.loads(mpath.read_text())
-        except json.JSONDecodeError as exc:
-            raise PanoScanError(f"{mpath}: not valid JSON ({exc})") from None
-    name = str(manifest.get("name") or root.resolve().name)
-    name = re.sub(r"[^A-Za-z0-9._+@-]", "_", name)
-    return Dataset(root=root, name=name, manifest=manifest)
-
-
-def scene_checksums(ds: Dataset, scene_ids: Sequence[str], cache: Path | None = None) -> dict[str, str]:
-    """The sha256 of each scene file: the manifest's checksum when it lists one, else the file's own.
-
-    Args:
-        ds: the dataset.
-        scene_ids: scenes whose files exist.
-        cache: a JSON file remembering the hashes computed here, keyed by path, size and modification
-            time (datasets without checksums in their manifest are then hashed once, not on every call).
-
-    Raises:
-        PanoScanError: a scene file cannot be read.
-    """
-    from panoscan.format import file_sha256
-
-    out: dict[str, str] = {}
-    memo: dict[str, Any] = (_load_json(cache) or {}) if cache is not None else {}
-    changed = False
-    for sid in scene_ids:
-        rec = ds.scene_record(sid) or {}
-        if rec.get("sha256") and rec.get("status", "complete") == "complete":
-            out[sid] = str(rec["sha256"])
-            continue
-        path = ds.scene_path(sid)
-        st = path.stat()
-        key = str(path.resolve())
-        stamp = [st.st_size, st.st_mtime_ns]
-        hit = memo.get(key)
-        if isinstance(hit, dict) and hit.get("stamp") == stamp and hit.get("sha256"):
-            out[sid] = str(hit["sha256"])
-            continue
-        out[sid] = file_sha256(path)
-        memo[key] = {"stamp": stamp, "sha256": out[sid]}
-        changed = True
-    if cache is not None and changed:
-        _write_json(cache, memo)
-    return out
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -669,7 +548,7 @@ def _save_scene_images(scene_dir: Path, scene_file: Any, info: _SceneInfo) -> st
 
     notes = []
     marker = scene_dir / "scene.json"
-    if (_load_json(marker) or {}).get("scene_sha256") != info.sha256:
+    if (read_json(marker) or {}).get("scene_sha256") != info.sha256:
         for name in ("gt.png", "events.png"):
             (scene_dir / name).unlink(missing_ok=True)
         _write_json(marker, {"scene_id": info.scene_id, "scene_sha256": info.sha256, "path": str(info.path.resolve())})
@@ -699,7 +578,7 @@ def _select_scenes(ds: Dataset, split: str, split_ids: list[str], scene_ids: Seq
             continue
         elsewhere = ""
         for other in SPLITS:
-            if other != split and (ds.root / "splits" / f"{other}.txt").is_file() and sid in ds.split(other):
+            if other != split and ds.has_split(other) and sid in ds.split(other):
                 elsewhere = f"; it is in split {other!r} (use --split {other})"
                 break
         hint = did_you_mean(sid, split_ids) if not elsewhere else ""
@@ -726,9 +605,7 @@ def _check_threads(threads: Any) -> int | None:
 def _refuse_incomplete(ds: Dataset, split: str, ids: list[str], missing: list[str]) -> PanoScanError:
     """The error for chosen scenes that the dataset lacks (an interrupted or failed generate)."""
     shown = ", ".join(missing[:5]) + (f", ... ({len(missing)} in all)" if len(missing) > 5 else "")
-    from panoscan.generate import last_command
-
-    cmd = last_command(ds.manifest)
+    cmd = ds.last_command()
     again = f"rerun `{cmd}`" if cmd else "rerun the `panoscan generate` command that made it"
     n_ok = len(ids) - len(missing)
     only = (f", or pass --complete-only (complete_only=True) to bench only the {n_ok} complete "
@@ -835,7 +712,7 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     to_rescore: list[tuple[str, dict[str, Any]]] = []
     replaced: list[str] = []
     for sid in ids:
-        rec = _load_json(mdir / f"{sid}.json")
+        rec = read_json(mdir / f"{sid}.json")
         if rec and rec.get("scene_sha256") != checksums[sid]:
             replaced.append(sid)  # a result of another scene file (or of schema 2, which records none)
             todo.append(sid)
@@ -935,7 +812,7 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     for sid in split_ids:
         if sid in records or sid in dataset_missing:
             continue
-        rec = _load_json(mdir / f"{sid}.json")
+        rec = read_json(mdir / f"{sid}.json")
         if rec is None:
             not_run.append(sid)
         elif rec.get("run_key") != key or rec.get("scene_sha256") != checksums[sid]:
@@ -961,14 +838,6 @@ def _now() -> str:
     from panoscan.provenance import utc_now
 
     return utc_now()
-
-
-def _load_json(path: Path) -> dict[str, Any] | None:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    return data if isinstance(data, dict) else None
 
 
 def _failure(status: str, kind: str, message: str, traceback: str = "", **extra: Any) -> dict[str, Any]:
@@ -1073,7 +942,7 @@ def _reap(job: _Job, timeout_s: float | None, sc: _Scoring) -> dict[str, Any]:
     if job.status == "no-start":
         return _failure("error", "WorkerStartError", f"the worker did not start within {START_LIMIT_S:g} s",
                         _tail(f["log"]), **common)
-    res = _load_json(f["result.json"])
+    res = read_json(f["result.json"])
     if res is None:
         code = job.returncode
         why = f"killed by signal {-code}" if code is not None and code < 0 else f"exit status {code}"

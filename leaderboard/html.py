@@ -27,6 +27,7 @@ import numpy as np
 
 from leaderboard.results import Run
 from leaderboard.tables import Cell, Table, _header_text, _num, build_tables
+from panoscan.dataset import open_dataset, scene_checksums
 from panoscan.errors import PanoScanError, UnknownNameError, did_you_mean
 from panoscan.provenance import short_hash
 
@@ -351,8 +352,6 @@ def _dataset_checksums(data_dir: Path, scene_ids: list[str], results_root: Path
     Hashes the bench run computed (for scene files whose manifest lists none) come from its cache in
     ``results_root/.cache/<dataset>/checksums.json``, so a page does not hash every scene file again.
     """
-    from benchmark.harness import open_dataset, scene_checksums
-
     ds = open_dataset(data_dir)
     present = [sid for sid in scene_ids if ds.scene_path(sid).is_file()]
     sums: dict[str, str | None] = dict.fromkeys(scene_ids)

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from panoscan.dataset import SPLITS, load_manifest, write_json_atomic, write_splits, write_text_atomic
 from panoscan.errors import PanoScanError, unknown_name
 
 __all__ = ["CaptureConfig", "CaptureInputs", "CaptureResult", "MANIFEST_KIND", "SPLITS",
@@ -37,9 +38,6 @@ MANIFEST_KIND = "panoscan-capture"
 MANIFEST_SCHEMA_VERSION = 1
 #: ``trajectory_source.kind`` values written by :func:`capture_scene`.
 TRAJECTORY_KINDS: tuple[str, ...] = ("imu_constant_angular_velocity", "imu_gyro_integrated")
-#: The splits of panoscan.generate.SPLITS (not imported from there: the CLI's parser reads this module, and
-#: panoscan.generate costs every command ~60 ms to import).
-SPLITS: tuple[str, ...] = ("train", "val", "test")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _EVENT_NAMES = ("events.txt", "events.h5", "events.hdf5", "events.npy")
 
@@ -235,8 +233,6 @@ def load_capture_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any] | N
             raise PanoScanError(f"{out}: exists and is not a capture dataset (no manifest.json; holds "
                                 f"{', '.join(sorted(others)[:5])}); give a new or empty folder")
         return None
-    from panoscan.generate import load_manifest
-
     manifest = load_manifest(out)
     kind = manifest.get("kind") if isinstance(manifest, dict) else None
     if kind != MANIFEST_KIND:
@@ -290,18 +286,14 @@ def capture_card_text(manifest: dict[str, Any]) -> str:
 
 
 def _save_dataset(out: Path, manifest: dict[str, Any]) -> Path:
-    from panoscan.generate import _atomic_text, _write_json_atomic
-
-    (out / "splits").mkdir(parents=True, exist_ok=True)
     recs = manifest["scenes"]
-    manifest["counts"] = {s: sum(1 for r in recs.values() if r.get("split") == s and r.get("status") == "complete")
-                          for s in SPLITS}
-    for s in SPLITS:
-        ids = [sid for sid, r in recs.items() if r.get("split") == s and r.get("status") == "complete"]
-        _atomic_text(out / "splits" / f"{s}.txt", "".join(f"{i}\n" for i in ids))
+    members = {s: [sid for sid, r in recs.items() if r.get("split") == s and r.get("status") == "complete"]
+               for s in SPLITS}
+    manifest["counts"] = {s: len(ids) for s, ids in members.items()}
+    write_splits(out, members)
     path = out / "manifest.json"
-    _write_json_atomic(path, manifest)
-    _atomic_text(out / "DATASET.md", capture_card_text(manifest))
+    write_json_atomic(path, manifest)
+    write_text_atomic(out / "DATASET.md", capture_card_text(manifest))
     return path
 
 

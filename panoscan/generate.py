@@ -23,6 +23,15 @@ from typing import Any
 import numpy as np
 
 from panoscan.config import apply_overrides, to_dict
+from panoscan.dataset import (
+    MANIFEST_SCHEMA_VERSION,
+    SPLITS,
+    last_command,
+    load_manifest,
+    scene_id,
+    write_json_atomic,
+    write_splits,
+)
 from panoscan.errors import PanoScanError, unknown_name
 from panoscan.provenance import provenance
 
@@ -31,9 +40,6 @@ __all__ = [
     "scene_split", "scene_seeds", "resolve_sensor", "make_scene", "generate", "GenerateReport",
     "load_manifest", "last_command", "config_hash", "pending_indices", "scene_record", "draw_scan",
 ]
-
-MANIFEST_SCHEMA_VERSION = 1
-SPLITS = ("train", "val", "test")
 
 
 @dataclass(frozen=True)
@@ -178,11 +184,6 @@ def config_hash(cfg: GenerateConfig) -> str:
     d.pop("n")
     d["effective_defaults"] = effective_defaults(cfg)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def scene_id(index: int) -> str:
-    """The id (and file stem) of scene ``index``."""
-    return f"scene_{int(index):06d}"
 
 
 def scene_seeds(seed: int, index: int) -> dict[str, Any]:
@@ -479,31 +480,6 @@ def _task(payload: tuple[dict[str, Any], int, str]) -> dict[str, Any]:
 
 
 # --- dataset level ------------------------------------------------------------------------------------
-def load_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The dataset's manifest.json, or None when there is none."""
-    path = Path(out_dir) / "manifest.json"
-    if not path.exists():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise PanoScanError(f"{path}: not a readable manifest ({exc}); move it away to start anew") from None
-
-
-def last_command(manifest: Any) -> str | None:
-    """The command of a dataset manifest's last run (``runs[-1].command``), None when it records none."""
-    runs = manifest.get("runs") if isinstance(manifest, dict) else None
-    if isinstance(runs, list) and runs and isinstance(runs[-1], dict) and runs[-1].get("command"):
-        return str(runs[-1]["command"])
-    return None
-
-
-def _write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=False, default=str))
-    os.replace(tmp, path)
-
-
 def _adopt(path: Path, cfg: GenerateConfig, index: int, known: dict[str, Any] | None
            ) -> tuple[dict[str, Any] | None, str]:
     """(record, "") for an existing complete scene file that is kept, or (None, why) when it must be redone.
@@ -662,7 +638,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
         }
 
     _write_splits(cfg, out)
-    _write_json_atomic(out / "manifest.json", snapshot())
+    write_json_atomic(out / "manifest.json", snapshot())
     done: list[str] = []
     failed: dict[str, str] = {}
     bar = _progress(len(todo), progress)
@@ -689,7 +665,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
                     bar.set_postfix_str(f"{n_events / el / 1e6:.2f} Mev/s, {len(failed)} failed", refresh=False)
                     bar.update(1)
                 if time.monotonic() - last_write > 2.0:
-                    _write_json_atomic(out / "manifest.json", snapshot())
+                    write_json_atomic(out / "manifest.json", snapshot())
                     last_write = time.monotonic()
     finally:
         if bar is not None:
@@ -708,7 +684,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
         history[-1]["finished"] = provenance()["created"]
         history[-1]["seconds"] = time.perf_counter() - started
         final = snapshot()
-        _write_json_atomic(out / "manifest.json", final)
+        write_json_atomic(out / "manifest.json", final)
         for partial in (out / "scenes").glob("*.partial*"):
             try:
                 partial.unlink()
@@ -724,14 +700,7 @@ def _write_splits(cfg: GenerateConfig, out: Path) -> None:
     members: dict[str, list[str]] = {s: [] for s in SPLITS}
     for index in range(int(cfg.n)):
         members[scene_split(cfg, index)].append(scene_id(index))
-    for split, ids in members.items():
-        _atomic_text(out / "splits" / f"{split}.txt", "".join(f"{i}\n" for i in ids))
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_splits(out, members)
 
 
 def _progress(total: int, enabled: bool) -> Any:

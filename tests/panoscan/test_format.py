@@ -583,7 +583,7 @@ def test_validate_catches_each_defect(scene_file, tmp_path, defect):
 
 def test_validate_streams_in_blocks(scene_file, tmp_path, monkeypatch, events):
     """Defects are found across block boundaries when the events are read a block at a time."""
-    monkeypatch.setattr(fmt, "_BLOCK", 1000)
+    monkeypatch.setattr(fmt.validator, "_BLOCK", 1000)
     assert validate(scene_file) == []
     bad = tmp_path / "b.h5"
     shutil.copy(scene_file, bad)
