@@ -369,8 +369,14 @@ def _write_log(history: Sequence[Mapping[str, Any]], run_dir: Path) -> None:
         for row in history:
             w.writerow({k: row.get(k, "") for k in cols})
     os.replace(tmp, run_dir / "log.csv")
-    plot_curves(history, run_dir / "curves.png.partial.png")
-    os.replace(run_dir / "curves.png.partial.png", run_dir / "curves.png")
+    part = run_dir / "curves.partial.png"
+    try:
+        plot_curves(history, part)
+        os.replace(part, run_dir / "curves.png")
+    except Exception as exc:  # the curve is a convenience: a drawing failure never stops training
+        part.unlink(missing_ok=True)
+        print(f"warning: curves.png not drawn ({type(exc).__name__}: {exc}); log.csv has the numbers",
+              file=sys.stderr, flush=True)
 
 
 class _Dist:

@@ -234,3 +234,15 @@ def test_training_data_and_scene_cache(tmp_path, data_dir):
     assert calls[-1] == 3.0
     with pytest.raises(PanoScanError, match="derivation"):
         cache.path("s", "0" * 64, "bad-name", {})
+
+
+def test_curve_failure_does_not_stop_training(tmp_path, data_dir, monkeypatch, capsys):
+    import benchmark.training.loop as loop
+
+    def boom(history, path):
+        raise ValueError("no backend")
+
+    monkeypatch.setattr(loop, "plot_curves", boom)
+    res = run_training(Toy, data_dir, tmp_path / "run", config="tiny", options=QUIET, overrides={"epochs": 1})
+    assert res.stopped == "done" and (tmp_path / "run" / "log.csv").is_file()
+    assert "curves.png not drawn" in capsys.readouterr().err
