@@ -22,6 +22,8 @@ GROUPS: tuple[str, ...] = ("methods", "renderers", "scenes", "metrics")
 BUILTINS: dict[str, dict[str, str]] = {
     "methods": {
         "accumulate": "baselines.accumulate:Accumulate",
+        "emba": "baselines.epba:Emba",
+        "epba": "baselines.epba:Epba",
         "gray": "baselines.gray:Gray",
     },
     "renderers": {

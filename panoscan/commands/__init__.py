@@ -1,1 +1,0 @@
-"""Subcommands of the ``panoscan`` CLI (see :mod:`panoscan.cli`)."""
