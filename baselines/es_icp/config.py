@@ -24,8 +24,10 @@ class EsIcpConfig:
             squared distance, ~1.3 deg).
         residual_tol_deg: a point farther from its line than this is an outlier in the step.
         reassociate_deg: neighbours are searched again once the pose has turned this much since the last
-            search (0: at every iteration, as EROAM; the default searches again only when the step moved
-            points by a fraction of the map's ~0.2-deg spacing, so a frame usually needs one or two searches).
+            search (0: at every iteration, as EROAM does; then the associations keep flipping between nearly
+            equal neighbours and Gauss-Newton rarely meets ``eps`` within 8 iterations). The default, half
+            the map's ~0.2-deg point spacing, searches once per frame after a good constant-velocity guess:
+            8x fewer searches for the same accuracy (tests/perf/perf_es_icp.py).
         neighbour_radius_deg: neighbours are searched within this angle only (a bound that ends searches in
             parts of the view the map does not hold yet; no line is fitted where fewer are found).
         keyframe_deg: a frame that has turned this much from the last keyframe is added to the map
@@ -50,13 +52,13 @@ class EsIcpConfig:
     min_inliers: int = 10
     line_tol_deg: float = 1.0
     residual_tol_deg: float = 1.0
-    reassociate_deg: float = 0.02
+    reassociate_deg: float = 0.1
     neighbour_radius_deg: float = 1.0
     keyframe_deg: float = 1.5
     cell_deg: float = 5.0
     cell_capacity: int = 600
     min_cell_capacity: int = 10
-    local_margin_deg: float = 10.0
+    local_margin_deg: float = 4.0
     leaf_size: int = 8
     motion_compensation: bool = True
     constant_velocity: bool = True

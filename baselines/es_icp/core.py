@@ -1,5 +1,6 @@
-"""The pure pieces of ES-ICP: bearings, event frames, motion compensation, the prediction, point-to-line ICP
-on the unit sphere and regional density control. numpy in, numpy out; numba for the per-event loops.
+"""The pure pieces of ES-ICP, numpy in and numpy out (numba for the per-event loops).
+
+Bearings, event frames, motion compensation, the prediction, point-to-line ICP on the unit sphere and regional density control. numpy in, numpy out; numba for the per-event loops.
 
 Conventions: bearings and map points are unit vectors; ``R`` is camera-to-world (3 x 3); angular
 velocities ``omega`` are body-frame (camera axes), rad/s: ``R(t) = R(t_ref) exp(hat(omega) (t - t_ref))``.
@@ -49,8 +50,10 @@ def _flat_table(camera: object) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------- frames
 def frame_bounds(n_events: int, frame_events: int, min_frame_events: int) -> np.ndarray:
-    """Start indices ``[F + 1]`` of consecutive event frames of ``frame_events`` (the last frame is dropped
-    when shorter than ``min_frame_events``)."""
+    """Start indices ``[F + 1]`` of consecutive event frames of ``frame_events``.
+
+    The last frame is dropped shorter than ``min_frame_events``).
+    """
     if frame_events < 1:
         raise PanoScanError(f"frame_events must be >= 1, got {frame_events}")
     starts = np.arange(0, n_events, frame_events, dtype=np.int64)
@@ -125,8 +128,10 @@ def predict(R_last: np.ndarray, omega: np.ndarray, dt_s: float) -> np.ndarray:
 # --------------------------------------------------------------------------------------- ICP (numba)
 @numba.njit(cache=True, nogil=True, inline="always")
 def _principal_axis(C: np.ndarray, v: np.ndarray) -> None:  # pragma: no cover - compiled
-    """Unit eigenvector of the largest eigenvalue of a symmetric PSD 3 x 3 ``C`` (power iteration from its
-    largest column; the line direction the SVD of the centred neighbours gives) into ``v``."""
+    """Unit eigenvector of the largest eigenvalue of a symmetric PSD 3 x 3 ``C`` into ``v``.
+
+    Power iteration from its largest column; the line direction the SVD of the centred neighbours gives.
+    """
     best = 0
     bn = -1.0
     for c in range(3):
@@ -339,8 +344,10 @@ def density_capacity(cell_deg: float, capacity: int, min_capacity: int = 1) -> n
 
 
 def cell_index(points: np.ndarray, cell_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """(latitude row, longitude column) of unit ``points`` on the docs/FORMAT.md sphere: longitude
-    ``atan2(x, z)``, latitude ``asin(y)`` (positive down), cells of ``cell_deg`` from (-90, -180)."""
+    """(latitude row, longitude column) of unit ``points`` on the docs/FORMAT.md sphere.
+
+    Longitude ``atan2(x, z)``, latitude ``asin(y)`` (positive down), cells of ``cell_deg`` from (-90, -180).
+    """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n_lat = int(math.ceil(180.0 / cell_deg))
     n_lon = int(math.ceil(360.0 / cell_deg))

@@ -142,9 +142,11 @@ def _track(xs: np.ndarray, ys: np.ndarray, ts: np.ndarray, starts: np.ndarray, f
            line_tol2: float, res_tol2: float, reassoc: float, nb_r2: float, b_kf: np.ndarray,
            pts: np.ndarray, node_lo: np.ndarray, node_hi: np.ndarray, node_dim: np.ndarray,
            node_split: np.ndarray, node_left: np.ndarray, node_right: np.ndarray):  # pragma: no cover
-    """Track frames ``f0, f0 + 1, ...`` (``f0 >= 1``: frame ``f0 - 1`` is done) until one becomes a keyframe
-    (its compensated bearings go to ``b_kf``) or the frames run out. Returns ``(next frame, keyframe?, n_kf,
-    have_omega)``; ``omega`` is updated in place."""
+    """Track frames ``f0, f0 + 1, ...`` until one becomes a keyframe or the frames run out.
+
+    ``f0 >= 1``: frame ``f0 - 1`` is done. A keyframe's compensated bearings go to ``b_kf``. Returns ``(next frame, keyframe?, n_kf,
+    have_omega)``; ``omega`` is updated in place.
+    """
     n_frames = starts.shape[0] - 1
     E = np.empty((3, 3))
     Rg = np.empty((3, 3))
@@ -394,7 +396,9 @@ def _config(config: EsIcpConfig | dict | None) -> EsIcpConfig:
 
 def estimate(scene_or_events: Any, camera: Any = None, config: EsIcpConfig | dict | None = None
              ) -> tuple[np.ndarray, np.ndarray]:
-    """The ES-ICP trajectory ``(t_us int64 [N] strictly increasing, q float64 [N, 4] w x y z camera-to-world)``,
-    first pose the identity. See :func:`run` for the arguments and errors."""
+    """The ES-ICP trajectory ``(t_us, q)`` of a scene or of events and their camera.
+
+    ``t_us`` int64 [N] strictly increasing, ``q`` float64 [N, 4] (w, x, y, z) camera-to-world, first pose the identity. See :func:`run` for the arguments and errors.
+    """
     return run(scene_or_events, camera, config).trajectory
 

@@ -150,11 +150,14 @@ def build_kdtree(points: np.ndarray, leaf: int = 8) -> KDTree:
 def knn(qx: float, qy: float, qz: float, k: int, pts: np.ndarray, node_lo: np.ndarray, node_hi: np.ndarray,
         node_dim: np.ndarray, node_split: np.ndarray, node_left: np.ndarray, node_right: np.ndarray,
         best_d: np.ndarray, best_i: np.ndarray, stack_n: np.ndarray, stack_d: np.ndarray, r2: float) -> int:  # pragma: no cover
-    """The ``k`` nearest points to ``q`` closer than ``sqrt(r2)``: fills ``best_d`` (squared distances,
+    """The ``k`` nearest points to ``q`` closer than ``sqrt(r2)``.
+
+    Fills ``best_d`` (squared distances,
     ascending; inf past the found ones) and ``best_i`` (rows of ``pts``); returns how many were found.
 
     The bound prunes the search: a query in an empty region (a part of the view the map does not hold yet)
-    ends after a few nodes instead of visiting the whole tree."""
+    ends after a few nodes instead of visiting the whole tree.
+    """
     found = 0
     for j in range(k):
         best_d[j] = r2
@@ -226,7 +229,9 @@ def _knn_batch(q: np.ndarray, k: int, r2: float, pts: np.ndarray, node_lo: np.nd
 
 def knn_batch(tree: KDTree, queries: np.ndarray, k: int = 5, radius: float = np.inf
               ) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` nearest neighbours of each query within ``radius``: ``(squared distances [m, k], rows of
+    """The ``k`` nearest neighbours of each query within ``radius``.
+
+    Returns ``(squared distances [m, k], rows of
     tree.pts [m, k])``; neighbours not found have distance inf and index -1.
     """
     q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
