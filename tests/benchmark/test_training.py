@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import dataclass
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the toy trainer module beside this file
+from _toy_trainer import Toy  # noqa: E402
 
 from benchmark.api import Method  # noqa: E402
 from benchmark.testing import make_tiny_dataset  # noqa: E402
@@ -42,64 +46,6 @@ def data_dir(tmp_path_factory):
     (root / "splits" / "train.txt").write_text("tiny0000\ntiny0001\n")
     (root / "splits" / "test.txt").write_text("")
     return root
-
-
-@dataclass(frozen=True)
-class ToyConfig:
-    epochs: int = 3
-    batch_size: int = 4
-    lr: float = 0.02
-    n_train: int = 16
-    interrupt_at: int = 0  # raise KeyboardInterrupt at this global step (tests only)
-
-
-class ToyTrainer:
-    configs = {"tiny": ToyConfig()}
-
-    def __init__(self):
-        self.calls = 0
-
-    def build_model(self, cfg):
-        return torch.nn.Sequential(torch.nn.Conv2d(1, 4, 3, padding=1), torch.nn.ReLU(),
-                                   torch.nn.Conv2d(4, 1, 3, padding=1))
-
-    def datasets(self, data_dir, cfg, cache_dir):
-        g = torch.Generator().manual_seed(1)
-        x = torch.rand(cfg.n_train + 4, 1, 16, 32, generator=g)
-        y = torch.nn.functional.avg_pool2d(x, 3, 1, 1)
-        m = torch.ones_like(x, dtype=torch.bool)
-        ds = torch.utils.data.TensorDataset(x, y, m)
-        return (torch.utils.data.Subset(ds, range(cfg.n_train)),
-                torch.utils.data.Subset(ds, range(cfg.n_train, cfg.n_train + 4)))
-
-    def loss(self, model, batch, cfg):
-        self.calls += 1
-        if cfg.interrupt_at and self.calls == cfg.interrupt_at:
-            raise KeyboardInterrupt
-        x, y, m = batch
-        loss = ((model(x) - y) ** 2).mean()
-        return loss, {"mse": float(loss.detach())}
-
-    def predict(self, model, batch, cfg):
-        x, y, m = batch
-        return model(x).clamp(0, 1), y, m
-
-    def optimizer(self, model, cfg):
-        return torch.optim.Adam(model.parameters(), lr=cfg.lr)
-
-    def scheduler(self, opt, cfg, steps_per_epoch):
-        return torch.optim.lr_scheduler.StepLR(opt, step_size=steps_per_epoch, gamma=0.5)
-
-    def checkpoint_config(self, cfg):
-        return {"channels": 4}
-
-
-class Toy(Method):
-    name = "toy"
-
-    @classmethod
-    def trainer(cls):
-        return ToyTrainer()
 
 
 QUIET = TrainOptions(progress=False, seed=5)
@@ -246,3 +192,27 @@ def test_curve_failure_does_not_stop_training(tmp_path, data_dir, monkeypatch, c
     res = run_training(Toy, data_dir, tmp_path / "run", config="tiny", options=QUIET, overrides={"epochs": 1})
     assert res.stopped == "done" and (tmp_path / "run" / "log.csv").is_file()
     assert "curves.png not drawn" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_match_one(tmp_path, data_dir):
+    """2 gloo processes with batch 2 each follow the loss trajectory of 1 process with batch 4."""
+    import os
+    import subprocess
+
+    script = Path(__file__).with_name("_ddp_toy.py")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+
+    def run(cmd):
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+        assert out.returncode == 0, out.stderr[-3000:]
+        line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+        return json.loads(line[7:])
+
+    one = run([sys.executable, str(script), str(data_dir), str(tmp_path / "one"), "4", "3"])
+    two = run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533",
+               str(script), str(data_dir), str(tmp_path / "two"), "4", "3"])
+    assert np.allclose(two["loss"], one["loss"], rtol=1e-4, atol=1e-6), (one, two)
+    assert np.allclose(two["val_psnr"], one["val_psnr"], atol=1e-3)
+    side = json.loads((tmp_path / "two" / "final.json").read_text())
+    assert side["world_size"] == 2
