@@ -193,3 +193,41 @@ def test_missing_weights_name_the_install_command(tmp_path, monkeypatch):
     monkeypatch.setenv("PANOSCAN_WEIGHTS", str(tmp_path))
     with pytest.raises(MissingDependencyError, match="panoscan weights install vgg16"):
         build_encoder("vgg16")
+
+
+def test_efficientnet_lite0_strides_random_init():
+    from benchmark.nn.efficientnet import EfficientNetLite0
+
+    net = EfficientNetLite0().eval()
+    with torch.no_grad():
+        out = net(torch.rand(1, 1, 128, 256))
+    assert {k: tuple(v.shape) for k, v in out.items()} == {
+        "s2": (1, 16, 64, 128), "s4": (1, 24, 32, 64), "s8": (1, 40, 16, 32), "s16": (1, 112, 8, 16),
+        "s32": (1, 1280, 4, 8)}
+    # the parameter names are the wheel's (lukemelas EfficientNet-PyTorch naming)
+    names = set(net.state_dict())
+    assert {"_conv_stem.weight", "_blocks.15._project_conv.weight", "_bn1.running_var"} <= names
+    assert "_blocks.0._expand_conv.weight" not in names  # block 0 has expand ratio 1
+
+
+def test_dinov2_from_a_user_file(tmp_path):
+    from benchmark.nn.dinov2 import DinoV2, convert_file
+
+    net = DinoV2("dinov2_vits14")
+    torch.manual_seed(0)
+    for p in net.parameters():
+        p.data.normal_(0, 0.02)
+    path = tmp_path / "dinov2_vits14_pretrain.pth"
+    torch.save(net.state_dict(), path)
+    arrays, info = convert_file("dinov2_vits14", path)
+    assert info["files"][path.name]["sha256"] == weights.sha256_bytes(path.read_bytes())
+    again = DinoV2("dinov2_vits14")
+    again.load_state_dict({k: torch.from_numpy(v) for k, v in arrays.items()})
+    x = torch.rand(1, 3, 64, 130)
+    with torch.no_grad():
+        a, b = net.eval()(x), again.eval()(x)
+    assert tuple(a["s14"].shape) == (1, 384, 5, 10) and torch.equal(a["s14"], b["s14"])
+    with pytest.raises(PanoScanError, match="dl.fbaipublicfiles.com/dinov2/dinov2_vitb14"):
+        convert_file("dinov2_vitb14", path)  # a ViT-S file is not a ViT-B one
+    with pytest.raises(PanoScanError, match="does not exist"):
+        convert_file("dinov2_vits14", tmp_path / "none.pth")
