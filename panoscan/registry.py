@@ -22,6 +22,8 @@ GROUPS: tuple[str, ...] = ("methods", "renderers", "scenes", "metrics")
 BUILTINS: dict[str, dict[str, str]] = {
     "methods": {
         "accumulate": "baselines.accumulate:Accumulate",
+        "cmax-slam": "baselines.cmax_slam:CMaxSLAM",
+        "cmax-slam-smt": "baselines.cmax_slam:CMaxSLAMSMT",
         "e2vid-gtpose": "baselines.e2vid:E2VIDGTPose",
         "e2vid-stitch": "baselines.e2vid:E2VIDStitch",
         "emba": "baselines.epba:Emba",

@@ -1,0 +1,347 @@
+"""The ``cmax-slam`` and ``cmax-slam-smt`` plugins: configuration, budgets and the pipeline's stages.
+
+Stages (timed, in the result's timings): ``load`` (events, bearings), ``front_end`` (angular velocities,
+:mod:`.frontend`), ``back_end`` (the refined rotation spline, :mod:`.backend`), ``mapping`` (the panoramic
+IWE for ``cmax-slam``; the per-pixel EKF for ``cmax-slam-smt``, :mod:`.smt`) and, for SMT, ``integration``
+(Poisson solve and display). Neither plugin reads the ground-truth poses: each returns its own trajectory
+(first pose the identity, sampled at ``trajectory_rate_hz``) and its image in that frame.
+
+Budgets: a scene with more than ``max_events`` events is refused before any work, and a run that passes
+``time_budget_s`` raises (a killed run keeps nothing). The defaults finish a quick-preset scene
+(davis240, ~12 M events) well inside 5 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from benchmark.api import Method, Reconstruction, Scene
+from panoscan.errors import PanoScanError
+
+__all__ = ["CMaxSLAMConfig", "CMaxSLAMSMTConfig", "CMaxSLAM", "CMaxSLAMSMT", "packet_size", "backend_height"]
+
+
+def packet_size(width: int, height: int, events_per_pixel: float) -> int:
+    """Events per front-end packet: ``events_per_pixel`` times the sensor's pixel count (>= 200).
+
+    0.25 events per pixel reproduces the original's smallest settings on both of its datasets (ECD's
+    240 x 180: 10 k; ECRot's 640 x 480-class scenes: 70 k); textured scenes support more.
+    """
+    return max(200, int(round(events_per_pixel * width * height)))
+
+
+def backend_height(fx: float, requested: int) -> int:
+    """The back-end panorama's height: ``requested`` or, when 0, the sensor's angular resolution.
+
+    Auto: ``pi * fx`` rows (one panorama pixel per sensor pixel at the centre), a multiple of 16 in
+    [64, 1024] (the original uses 512 for its 240 x 180 synthetic data).
+    """
+    if requested:
+        return int(requested)
+    return int(min(1024, max(64, 16 * round(math.pi * fx / 16))))
+
+
+@dataclass(frozen=True)
+class CMaxSLAMConfig:
+    """Parameters of CMax-SLAM (defaults from the original's launch files where it has them).
+
+    Attributes:
+        events_per_pixel: front-end packet size per sensor pixel (:func:`packet_size`).
+        packet_dt_s: spacing of the front-end's angular velocities (s).
+        batch: events per mini-batch sharing one warp (front-end and back-end).
+        frontend_sigma: Gaussian blur of the sensor IWE (pixels).
+        frontend_max_iter: optimiser iterations (and evaluations) per packet.
+        max_span_factor: a packet spanning more than this many ``packet_dt_s`` gets omega = 0.
+        spline_degree: 1 (linear) or 3 (cubic) rotation spline.
+        dt_knot: knot spacing (s).
+        window_s: back-end sliding window (s).
+        stride_s: back-end window stride (s).
+        backend_pano_height: back-end panorama height (0: :func:`backend_height`).
+        backend_sigma: Gaussian blur of the panoramic IWE (pixels).
+        backend_sample: the back-end uses every n-th event.
+        backend_max_iter: optimiser iterations (and evaluations) per window.
+        min_event_rate: windows below this event rate (ev/s) are not refined.
+        max_update_times: a global-map pixel freezes after this many field-of-view checks (every 0.05 s).
+        refine: False skips the back-end's refinement (integrated front-end only; an ablation).
+        trajectory_rate_hz: rate of the returned trajectory's samples.
+        max_events: refuse scenes with more events (the event budget).
+        time_budget_s: raise when the run takes longer (the time budget; nothing is kept).
+        iwe_percentile: (``cmax-slam``) percentile of the panoramic IWE's non-zero pixels mapped to white.
+    """
+
+    events_per_pixel: float = 0.5
+    packet_dt_s: float = 0.01
+    batch: int = 100
+    frontend_sigma: float = 1.0
+    frontend_max_iter: int = 50
+    max_span_factor: float = 10.0
+    spline_degree: int = 1
+    dt_knot: float = 0.05
+    window_s: float = 0.2
+    stride_s: float = 0.1
+    backend_pano_height: int = 0
+    backend_sigma: float = 1.0
+    backend_sample: int = 1
+    backend_max_iter: int = 50
+    min_event_rate: float = 10_000.0
+    max_update_times: int = 200
+    refine: bool = True
+    trajectory_rate_hz: float = 1000.0
+    max_events: int = 40_000_000
+    time_budget_s: float = 290.0
+    iwe_percentile: float = 99.0
+
+    def __post_init__(self) -> None:
+        pos = {"events_per_pixel": self.events_per_pixel, "packet_dt_s": self.packet_dt_s, "dt_knot": self.dt_knot,
+               "window_s": self.window_s, "stride_s": self.stride_s, "trajectory_rate_hz": self.trajectory_rate_hz,
+               "time_budget_s": self.time_budget_s, "max_span_factor": self.max_span_factor}
+        for k, v in pos.items():
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise PanoScanError(f"cmax-slam: {k} must be a positive number, got {v!r}")
+        for k in ("batch", "frontend_max_iter", "backend_sample", "backend_max_iter", "max_events"):
+            if int(getattr(self, k)) < 1:
+                raise PanoScanError(f"cmax-slam: {k} must be >= 1, got {getattr(self, k)!r}")
+        if self.spline_degree not in (1, 3):
+            raise PanoScanError(f"cmax-slam: spline_degree must be 1 or 3, got {self.spline_degree!r}")
+        if self.stride_s > self.window_s:
+            raise PanoScanError(f"cmax-slam: stride_s ({self.stride_s}) must be <= window_s ({self.window_s})")
+        if self.backend_pano_height < 0 or self.backend_pano_height % 2 and self.backend_pano_height:
+            raise PanoScanError(f"cmax-slam: backend_pano_height must be 0 (auto) or a positive even number, "
+                                f"got {self.backend_pano_height}")
+        if self.frontend_sigma < 0 or self.backend_sigma < 0:
+            raise PanoScanError(f"cmax-slam: blur sigmas must be >= 0, got {self.frontend_sigma}, {self.backend_sigma}")
+        if not 0 < self.iwe_percentile <= 100:
+            raise PanoScanError(f"cmax-slam: iwe_percentile must be in (0, 100], got {self.iwe_percentile}")
+
+
+@dataclass(frozen=True)
+class CMaxSLAMSMTConfig(CMaxSLAMConfig):
+    """CMax-SLAM's trajectory plus SMT's mapping (the EKF and display parameters added).
+
+    Attributes:
+        contrast: the nominal contrast threshold C (a scene's own thresholds are hidden).
+        prior_var: prior variance of each gradient component (log intensity per panorama pixel, squared).
+        rel_noise: relative measurement noise of ``C / tau``.
+        abs_noise: absolute measurement noise floor (1/s).
+        tau_min_s, tau_max_s: clip of the time since a pixel's previous event (s).
+        converged: a pixel is valid when its covariance's smallest eigenvalue is below this share of the prior.
+        min_hits: and it had at least this many measurements.
+        map_height: the mapping panorama's height (0: the output's); the result is resampled to the output.
+        display: ``srgb`` or ``stretch`` (:func:`.smt.display_luma`).
+        white_percentile: percentile of L on the mask shown as white.
+    """
+
+    contrast: float = 0.2
+    prior_var: float = 1.0
+    rel_noise: float = 0.5
+    abs_noise: float = 1.0
+    tau_min_s: float = 5e-4
+    tau_max_s: float = 0.5
+    converged: float = 0.25
+    min_hits: int = 3
+    map_height: int = 0
+    display: str = "srgb"
+    white_percentile: float = 99.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        from baselines.cmax_slam.smt import DISPLAYS
+
+        for k in ("contrast", "prior_var", "rel_noise", "tau_min_s", "tau_max_s"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise PanoScanError(f"cmax-slam-smt: {k} must be > 0, got {v!r}")
+        if self.abs_noise < 0 or self.tau_max_s < self.tau_min_s:
+            raise PanoScanError(f"cmax-slam-smt: need abs_noise >= 0 and tau_max_s >= tau_min_s, got "
+                                f"{self.abs_noise}, {self.tau_min_s}, {self.tau_max_s}")
+        if not 0 < self.converged <= 1:
+            raise PanoScanError(f"cmax-slam-smt: converged must be in (0, 1], got {self.converged}")
+        if self.display not in DISPLAYS:
+            raise PanoScanError(f"cmax-slam-smt: display must be one of {', '.join(DISPLAYS)}, got {self.display!r}")
+        if not 0 < self.white_percentile <= 100:
+            raise PanoScanError(f"cmax-slam-smt: white_percentile must be in (0, 100], got {self.white_percentile}")
+        if self.map_height < 0 or self.map_height % 2:
+            raise PanoScanError(f"cmax-slam-smt: map_height must be 0 (the output's) or even, got {self.map_height}")
+
+
+class _Tracker:
+    """What both plugins share: load the events, run the front-end and the back-end, sample the trajectory."""
+
+    def __init__(self, method: Method, cfg: CMaxSLAMConfig, scene: Scene) -> None:
+        self.method, self.cfg, self.scene = method, cfg, scene
+        self.deadline = time.monotonic() + cfg.time_budget_s
+        n = scene.num_events
+        if n > cfg.max_events:
+            raise PanoScanError(f"{method.display_name}: scene {scene.scene_id!r} has {n} events, over the event "
+                                f"budget max_events={cfg.max_events} (raise it with --method-arg max_events=N)")
+        if n < 2 * cfg.batch:
+            raise PanoScanError(f"{method.display_name}: scene {scene.scene_id!r} has {n} events, too few to track")
+
+    def check_time(self, where: str) -> None:
+        if time.monotonic() > self.deadline:
+            raise PanoScanError(f"{self.method.display_name}: time budget time_budget_s={self.cfg.time_budget_s} "
+                                f"exceeded ({where})")
+
+    def run(self) -> dict[str, Any]:
+        from baselines.cmax_slam.backend import run_backend
+        from baselines.cmax_slam.frontend import run_frontend
+
+        cfg, m, scene = self.cfg, self.method, self.scene
+        with m.stage("load"):
+            ev = scene.events()
+            cam = scene.camera
+            b = np.ascontiguousarray(cam.bearings()[ev["y"], ev["x"]], dtype=np.float64)
+            t_us = np.asarray(ev["t"], dtype=np.int64)
+        self.check_time("load")
+        h, w = cam.height, cam.width
+        n_packet = packet_size(w, h, cfg.events_per_pixel)
+        with m.stage("front_end"):
+            fe = run_frontend(t_us, b, np.asarray(cam.K), (h, w), n_events=n_packet, dt_s=cfg.packet_dt_s,
+                              batch=cfg.batch, sigma=cfg.frontend_sigma, max_iter=cfg.frontend_max_iter,
+                              max_span_factor=cfg.max_span_factor, deadline=self.deadline)
+        hb = backend_height(float(cam.K[0, 0]), cfg.backend_pano_height)
+        with m.stage("back_end"):
+            fp = np.ascontiguousarray(cam.bearings()[::2, ::2].reshape(-1, 3))
+            be = run_backend(t_us, b, fe.t_us, fe.omega, fp, (hb, 2 * hb), dt_knot=cfg.dt_knot,
+                             degree=cfg.spline_degree, window_s=cfg.window_s, stride_s=cfg.stride_s,
+                             batch=cfg.batch, sigma=cfg.backend_sigma, sample=cfg.backend_sample,
+                             max_iter=cfg.backend_max_iter, min_rate=cfg.min_event_rate,
+                             max_update_times=cfg.max_update_times, refine=cfg.refine, deadline=self.deadline)
+            traj = sample_trajectory(be, int(t_us[0]), int(t_us[-1]), cfg.trajectory_rate_hz)
+        self.check_time("back-end")
+        extra = {"events": int(len(t_us)), "packet_events": n_packet, "packets": int(len(fe.t_us)),
+                 "still_packets": int(fe.still.sum()), "frontend_evals": int(fe.n_evals),
+                 "frontend_events_warped": int(fe.events_warped), "backend_pano_height": hb,
+                 "windows": be.windows, "windows_refined": be.windows_refined, "backend_evals": be.n_evals}
+        return {"t_us": t_us, "bearings": b, "camera": cam, "ev": ev, "backend": be, "trajectory": traj,
+                "extra": extra}
+
+
+def sample_trajectory(be: Any, t0_us: int, t1_us: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """The back-end's spline sampled at ``rate_hz`` over ``[t0_us, t1_us]``, re-gauged to start at identity."""
+    from panoscan.geometry import quat_conjugate, quat_multiply, quat_normalize
+
+    step = max(1, int(round(1e6 / rate_hz)))
+    t = np.arange(t0_us, t1_us + 1, step, dtype=np.int64)
+    if t[-1] != t1_us:
+        t = np.append(t, np.int64(t1_us))
+    q = be.rotations(t * 1e-6)
+    q = quat_normalize(quat_multiply(quat_conjugate(q[:1]), q))
+    q[0] = (1.0, 0.0, 0.0, 0.0)
+    return t, q
+
+
+def _batched_rotations(be: Any, t_us: np.ndarray, batch: int, gauge: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per mini-batch: (batch index of each event, rotation matrices [B, 3, 3], world angular velocity [B, 3])."""
+    from panoscan.geometry import quat_conjugate, quat_multiply, quat_to_matrix, quat_to_rotvec
+
+    n = len(t_us)
+    starts = np.arange(0, n, batch)
+    ends = np.minimum(starts + batch, n) - 1
+    mid = 0.5 * (t_us[starts] + t_us[ends]).astype(np.float64) * 1e-6
+    batch_of = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, n)))
+    g = quat_conjugate(gauge)[None]
+    q = quat_multiply(g, be.rotations(mid))
+    h = 5e-4
+    qa = quat_multiply(g, be.rotations(mid + h))
+    qb = quat_multiply(g, be.rotations(mid - h))
+    omega_w = quat_to_rotvec(quat_multiply(qa, quat_conjugate(qb))) / (2 * h)
+    return batch_of, quat_to_matrix(q), omega_w
+
+
+class CMaxSLAM(Method):
+    """CMax-SLAM: front-end angular velocities + back-end spline refinement; the image is its panoramic IWE."""
+
+    name = "cmax-slam"
+    requires = ()
+    uses_gt_poses = False
+    Config = CMaxSLAMConfig
+    version = "1"
+
+    def reconstruct(self, scene: Scene) -> Reconstruction:
+        """Track the rotation and draw the events on the panorama with it."""
+        from baselines.cmax_slam import kernels
+        from benchmark.images import normalise_event_map
+        from panoscan.geometry import coverage_mask, quat_to_matrix
+
+        cfg = self.config
+        tr = _Tracker(self, cfg, scene)
+        out = tr.run()
+        H, W = scene.pano_shape
+        t_us, q = out["trajectory"]
+        with self.stage("mapping"):
+            gauge = out["backend"].rotations(np.array([t_us[0] * 1e-6]))[0]
+            batch_of, R, _ = _batched_rotations(out["backend"], out["t_us"], cfg.batch, gauge)
+            emap = np.zeros((H, W))
+            for a in range(0, len(batch_of), 1_000_000):
+                sl = slice(a, a + 1_000_000)
+                d = np.einsum("nij,nj->ni", R[batch_of[sl]], out["bearings"][sl])
+                emap += kernels.pano_vote_full(d, H, W)
+            luma = normalise_event_map(emap.astype(np.float32), cfg.iwe_percentile)
+            mask = coverage_mask(out["camera"], quat_to_matrix(q[:: max(1, len(q) // 2000)]), H, W).astype(bool)
+        return Reconstruction(luma=luma, mask=mask, trajectory=(t_us, q), extra=out["extra"])
+
+
+class CMaxSLAMSMT(Method):
+    """CMax-SLAM's trajectory + SMT mapping: per-pixel gradient EKF and Poisson integration (the paper's row)."""
+
+    name = "cmax-slam-smt"
+    requires = ()
+    uses_gt_poses = False
+    Config = CMaxSLAMSMTConfig
+    version = "1"
+
+    def reconstruct(self, scene: Scene) -> Reconstruction:
+        """Track the rotation, then map the panorama's log-intensity gradient and integrate it."""
+        from baselines.cmax_slam import kernels, smt
+
+        cfg = self.config
+        tr = _Tracker(self, cfg, scene)
+        out = tr.run()
+        H, W = scene.pano_shape
+        Hm = cfg.map_height or H
+        Wm = 2 * Hm
+        t_us, q = out["trajectory"]
+        ev, cam = out["ev"], out["camera"]
+        with self.stage("mapping"):
+            gauge = out["backend"].rotations(np.array([t_us[0] * 1e-6]))[0]
+            batch_of, R, omega_w = _batched_rotations(out["backend"], out["t_us"], cfg.batch, gauge)
+            n = len(batch_of)
+            u = np.empty(n, np.float32)
+            v = np.empty(n, np.float32)
+            pu = np.empty(n, np.float32)
+            pv = np.empty(n, np.float32)
+            for a in range(0, n, 1_000_000):
+                sl = slice(a, a + 1_000_000)
+                d = np.einsum("nij,nj->ni", R[batch_of[sl]], out["bearings"][sl])
+                u[sl], v[sl], pu[sl], pv[sl] = smt.pixel_velocity(d, omega_w[batch_of[sl]], Hm, Wm)
+            tr.check_time("mapping")
+            pix = ev["y"].astype(np.int64) * cam.width + ev["x"].astype(np.int64)
+            t_s = (out["t_us"] - out["t_us"][0]) * 1e-6
+            g, P, hits, used = kernels.ekf_gradient_map(
+                pix, t_s, ev["p"].astype(np.float64), u, v, pu, pv, cam.width * cam.height, Hm, Wm,
+                float(cfg.contrast), float(cfg.prior_var), float(cfg.rel_noise), float(cfg.abs_noise),
+                float(cfg.tau_min_s), float(cfg.tau_max_s))
+            tr_p = P[..., 0] + P[..., 2]
+            det = P[..., 0] * P[..., 2] - P[..., 1] ** 2
+            lam_min = 0.5 * (tr_p - np.sqrt(np.maximum(tr_p ** 2 - 4 * det, 0.0)))
+            mask_m = (lam_min < cfg.converged * cfg.prior_var) & (hits >= cfg.min_hits)
+        tr.check_time("mapping")
+        with self.stage("integration"):
+            gu, gv = smt.centred_to_forward(g)
+            L = smt.poisson_periodic(gu, gv)
+            if Hm != H:
+                from scipy.ndimage import zoom
+
+                L = zoom(L, (H / Hm, W / Wm), order=1, mode="grid-wrap")
+                mask_m = zoom(mask_m.astype(np.float64), (H / Hm, W / Wm), order=1) > 0.5
+            if not mask_m.any():
+                raise PanoScanError(f"cmax-slam-smt: no panorama pixel converged on scene {scene.scene_id!r}")
+            luma = smt.display_luma(L, mask_m, cfg.display, cfg.white_percentile)
+        extra = dict(out["extra"], ekf_updates=int(used[0]), mask_fraction=float(mask_m.mean()))
+        return Reconstruction(luma=luma, mask=mask_m, trajectory=(t_us, q), extra=extra)
