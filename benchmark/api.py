@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import importlib.util
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -29,13 +28,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from panoscan.config import from_dict, to_dict
-from panoscan.errors import MissingDependencyError, PanoScanError
+from panoscan.errors import PanoScanError
+from panoscan.plugins import EXTRA_MODULES, EmptyConfig, Plugin, check_requires
 
 __all__ = ["Method", "Scene", "Reconstruction", "ReconstructionError", "GTPoseAccessError", "EmptyConfig",
            "timer", "check_requires", "EXTRA_MODULES", "PUBLIC_ATTRS", "GT_POSE_ATTRS"]
-
-#: The module whose presence shows that an extra is installed.
-EXTRA_MODULES: dict[str, str] = {"torch": "torch", "mitsuba": "mitsuba", "dask": "distributed"}
 
 #: Root attributes every method may read through :attr:`Scene.attrs`: what a real capture knows about
 #: itself. Left out on purpose: ``scan`` / ``scan_preset`` (the trajectory's parameters), ``seed``,
@@ -59,11 +56,6 @@ class GTPoseAccessError(PanoScanError):
     """A method that does not declare ``uses_gt_poses`` asked for the ground-truth trajectory."""
 
 
-@dataclass(frozen=True)
-class EmptyConfig:
-    """The configuration of a method without parameters."""
-
-
 @contextlib.contextmanager
 def timer(name: str, into: dict[str, float]) -> Iterator[None]:
     """Add the wall time of the ``with`` block to ``into[name]`` (seconds; repeated names accumulate)."""
@@ -72,18 +64,6 @@ def timer(name: str, into: dict[str, float]) -> Iterator[None]:
         yield
     finally:
         into[name] = into.get(name, 0.0) + (time.perf_counter() - t0)
-
-
-def check_requires(requires: tuple[str, ...] | list[str], who: str) -> None:
-    """Raise :class:`MissingDependencyError` naming the install command when an extra is missing.
-
-    Only looks the module up (``importlib.util.find_spec``); nothing is imported.
-    """
-    missing = [extra for extra in requires
-               if importlib.util.find_spec(EXTRA_MODULES.get(extra, extra)) is None]
-    if missing:
-        extras = ",".join(missing)
-        raise MissingDependencyError(f"{who} needs the extra(s) {extras}: pip install 'panoscan[{extras}]'")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -320,10 +300,10 @@ class Scene:
 
 
 # ----------------------------------------------------------------------------------------------------------
-class Method:
+class Method(Plugin):
     """Base class of reconstruction methods (registry group ``methods``).
 
-    Subclasses set the class attributes and implement :meth:`reconstruct`. Optional hooks: :meth:`setup`
+    The plugin protocol (:class:`panoscan.plugins.Plugin`, docs/PLUGINS.md) plus the method's hooks. Subclasses set the class attributes and implement :meth:`reconstruct`. Optional hooks: :meth:`setup`
     (load weights, compile; timed apart from the reconstruction) and :meth:`teardown`.
 
     Attributes:

@@ -151,7 +151,7 @@ def _png_uri(img: np.ndarray) -> str:
 def _read_png(path: Path | None) -> np.ndarray | None:
     if path is None or not path.is_file():
         return None
-    from benchmark.images import read_png
+    from panoscan.images import read_png
 
     try:
         img = read_png(path)
@@ -227,8 +227,8 @@ def _gt_image(runs: list[Run], scene_id: str, data_dir: Path | None
     if data_dir is not None:
         path = Path(data_dir) / "scenes" / f"{scene_id}.h5"
         if path.is_file():
-            from benchmark.images import to_u8
             from panoscan.format import Scene as SceneFile
+            from panoscan.images import to_u8
 
             try:
                 with SceneFile(path) as f:

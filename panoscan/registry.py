@@ -14,7 +14,7 @@ from typing import Any
 
 from panoscan.errors import DuplicateNameError, PanoScanError, unknown_name
 
-__all__ = ["GROUPS", "BUILTINS", "entries", "names", "get", "register", "unregister", "target"]
+__all__ = ["GROUPS", "BUILTINS", "entries", "names", "problems", "get", "register", "unregister", "target"]
 
 GROUPS: tuple[str, ...] = ("methods", "renderers", "scenes", "metrics")
 
@@ -53,7 +53,8 @@ BUILTINS: dict[str, dict[str, str]] = {
 }
 
 _runtime: dict[str, dict[str, str]] = {g: {} for g in GROUPS}
-_cache: dict[str, dict[str, str]] = {}
+#: group -> (merged built-in and entry-point names, name -> why an entry point was left out)
+_cache: dict[str, tuple[dict[str, str], dict[str, str]]] = {}
 _loaded: dict[tuple[str, str], Any] = {}
 
 
@@ -62,36 +63,46 @@ def _check_group(group: str) -> None:
         raise unknown_name("registry group", group, GROUPS)
 
 
-def _entry_points(group: str) -> dict[str, str]:
-    found: dict[str, str] = {}
-    for ep in metadata.entry_points(group=f"panoscan.{group}"):
-        if ep.name in found and found[ep.name] != ep.value:
-            raise DuplicateNameError(
-                f"{group} plugin {ep.name!r} is registered twice by entry points: "
-                f"{found[ep.name]!r} and {ep.value!r}"
-            )
-        found[ep.name] = ep.value
-    return found
+def _merged(group: str) -> tuple[dict[str, str], dict[str, str]]:
+    """(built-ins and the entry points that do not clash, entry-point name -> why it was left out).
+
+    An entry point that reuses a built-in's name, or a name two entry points give different targets, is
+    left out with its reason: it never hides a built-in, and the other plugins stay usable.
+    """
+    if group not in _cache:
+        merged = dict(BUILTINS[group])
+        problems: dict[str, str] = {}
+        found: dict[str, str] = {}
+        for ep in metadata.entry_points(group=f"panoscan.{group}"):
+            if ep.name in found and found[ep.name] != ep.value:
+                problems[ep.name] = (f"{group} plugin {ep.name!r} is registered twice by entry points: "
+                                     f"{found[ep.name]!r} and {ep.value!r}")
+            found.setdefault(ep.name, ep.value)
+        for name, value in found.items():
+            if name in problems:
+                continue
+            if name in merged and merged[name] != value:
+                problems[name] = (f"{group} plugin {name!r} from an entry point ({value!r}) clashes with the "
+                                  f"built-in {merged[name]!r}; rename the entry point")
+                continue
+            merged[name] = value
+        _cache[group] = (merged, problems)
+    return _cache[group]
+
+
+def problems(group: str) -> dict[str, str]:
+    """Entry points of a group that were left out (a name clash), with why: ``ls`` lists them."""
+    _check_group(group)
+    return dict(sorted(_merged(group)[1].items()))
 
 
 def entries(group: str) -> dict[str, str]:
-    """All names of a group with their ``module:attr`` targets, sorted by name.
+    """All usable names of a group with their ``module:attr`` targets, sorted by name.
 
-    Raises:
-        DuplicateNameError: when an entry point reuses a built-in or another entry point's name.
+    Entry points whose name clashes are left out (see :func:`problems`); they never break the others.
     """
     _check_group(group)
-    if group not in _cache:
-        merged = dict(BUILTINS[group])
-        for name, value in _entry_points(group).items():
-            if name in merged and merged[name] != value:
-                raise DuplicateNameError(
-                    f"{group} plugin {name!r} from an entry point ({value!r}) clashes with the built-in "
-                    f"{merged[name]!r}"
-                )
-            merged[name] = value
-        _cache[group] = merged
-    merged = dict(_cache[group])
+    merged = dict(_merged(group)[0])
     for name, value in _runtime[group].items():
         merged[name] = value
     return dict(sorted(merged.items()))
@@ -103,9 +114,17 @@ def names(group: str) -> list[str]:
 
 
 def target(group: str, name: str) -> str:
-    """The ``module:attr`` string behind a name (no import)."""
+    """The ``module:attr`` string behind a name (no import).
+
+    Raises:
+        UnknownNameError: the name is not registered.
+        DuplicateNameError: only clashing entry points carry the name.
+    """
     known = entries(group)
     if name not in known:
+        left_out = _merged(group)[1]
+        if name in left_out:
+            raise DuplicateNameError(left_out[name])
         raise unknown_name(group.rstrip("s"), name, list(known))
     return known[name]
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from panoscan.errors import MissingDependencyError, PanoScanError, unknown_name
+from renderers.base import Renderer
 from renderers.remap import check_out, check_panorama, check_rotations, pad_level
 
 __all__ = ["MitsubaConfig", "MitsubaRenderer", "mitsuba_envmap_layout", "import_mitsuba"]
@@ -149,7 +150,7 @@ class _Virtual:
         return math.degrees(2.0 * math.atan(0.5 * self.width / self.f))
 
 
-class MitsubaRenderer:
+class MitsubaRenderer(Renderer):
     """Reference renderer: Mitsuba 3 envmap + perspective sensor (registry ``renderers`` / ``mitsuba``).
 
     ``MitsubaRenderer(config)`` or ``MitsubaRenderer(**config_fields)``. Mitsuba is imported on first

@@ -44,6 +44,7 @@ import numba
 import numpy as np
 
 from panoscan.errors import PanoScanError
+from renderers.base import Renderer
 
 __all__ = ["RemapConfig", "RemapRenderer", "check_rotations", "check_panorama", "sensor_pitch"]
 
@@ -386,7 +387,7 @@ def _render_kernel(pyr, offs, hs, ws, kmax, nk, bear, ell, lvl0, lfrac, thr, lev
                 out[t, p] = val
 
 
-class RemapRenderer:
+class RemapRenderer(Renderer):
     """Views of a panorama through a camera, by exact per-pixel rays and antialiased bilinear sampling.
 
     Registry ``renderers`` / ``remap``. ``RemapRenderer(config)`` or ``RemapRenderer(**config_fields)``.

@@ -1,6 +1,6 @@
 """The ``panoscan`` command line.
 
-Each subcommand is a module in :mod:`panoscan.commands` with ``NAME``, ``HELP``,
+Each subcommand is a module in :mod:`panoscan.cli` with ``NAME``, ``HELP``,
 ``add_arguments(parser)`` and ``run(args) -> int``. Those modules import nothing heavy at module level
 (no torch, mitsuba or cv2): the work is imported inside ``run``. A command appears here when it works.
 """
@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"panoscan {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        module = importlib.import_module(f"panoscan.commands.{name}")
+        module = importlib.import_module(f"panoscan.cli.{name}")
         p = sub.add_parser(module.NAME, help=module.HELP, description=module.__doc__, parents=[common],
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_arguments(p)

@@ -36,7 +36,7 @@ import argparse
 import math
 import sys
 
-from panoscan.commands._out import emit, table
+from panoscan.cli._out import emit, table
 
 NAME = "bench"
 HELP = "run a method over a dataset split, score it, write results"
@@ -45,31 +45,10 @@ EXIT_FAILURES = 3
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``panoscan bench``."""
-    p.add_argument("--method", required=True, help="a registered method (see `panoscan ls methods`)")
-    p.add_argument("--data", required=True, metavar="DIR", help="the dataset folder")
-    p.add_argument("--split", default="test", help="which split (default: test)")
-    p.add_argument("--scenes", nargs="+", metavar="ID", default=None, help="only these scenes of the split")
-    p.add_argument("--method-arg", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a field of the method's Config (repeatable)")
-    p.add_argument("--workers", type=int, default=1, metavar="K", help="scenes run at a time (default 1)")
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
-                   help="seconds per scene for the method before it is killed (default: none)")
-    p.add_argument("--out", default="results", metavar="RESULTS", help="results root (default: results)")
-    p.add_argument("--alignment", default="none", choices=("none", "affine", "histogram"),
-                   help="alignment before full-reference metrics (default none, the paper's protocol)")
-    p.add_argument("--metrics", nargs="+", default=None, metavar="NAME",
-                   help="metrics to compute (default: every registered one that applies); naming a "
-                        "reference-free metric computes it on synthetic scenes too")
-    p.add_argument("--label", default=None, help="results folder / leaderboard row name (default: method)")
-    p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="thread count (OMP/MKL/Numba), >= 1, of each scene's process (default: the libraries')")
-    p.add_argument("--rescore", action="store_true",
-                   help="score every stored reconstruction again without running the method")
-    p.add_argument("--force", action="store_true", help="run the method on every scene again")
-    p.add_argument("--complete-only", action="store_true",
-                   help="on an incomplete dataset (interrupted generate), bench only its complete scenes "
-                        "instead of refusing")
+    """Arguments of ``panoscan bench``: one per field of :class:`benchmark.config.BenchConfig`, and --strict."""
+    from benchmark.config import add_cli_arguments
+
+    add_cli_arguments(p)
     p.add_argument("--strict", action="store_true", help=f"exit {EXIT_FAILURES} when any scene or metric failed")
 
 
@@ -81,18 +60,13 @@ def _fmt(v: float | None) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark."""
-    from benchmark.harness import run_benchmark
-    from panoscan.config import parse_overrides
+    from benchmark.config import from_cli
+    from benchmark.harness import run as run_bench
     from panoscan.errors import PanoScanError
 
     if args.rescore and args.force:
         raise PanoScanError("--rescore and --force exclude each other (--force reruns and scores everything)")
-    result = run_benchmark(args.method, args.data, split=args.split, scene_ids=args.scenes,
-                           method_args=parse_overrides(args.method_arg), workers=args.workers,
-                           timeout_s=args.timeout, out_dir=args.out, metrics=args.metrics,
-                           alignment=args.alignment, label=args.label, threads=args.threads,
-                           progress=not (args.quiet or args.json), rescore=args.rescore, force=args.force,
-                           complete_only=args.complete_only)
+    result = run_bench(from_cli(args), progress=not (args.quiet or args.json))
     s = result.summary
     c = s["counts"]
     rows, not_applicable = [], []

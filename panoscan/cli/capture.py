@@ -29,7 +29,7 @@ from __future__ import annotations
 import argparse
 import shlex
 
-from panoscan.commands._out import emit, say
+from panoscan.cli._out import emit, say
 from panoscan.errors import PanoScanError
 
 NAME = "capture"
@@ -38,8 +38,8 @@ HELP = "import real event recordings (text, HDF5, .npy) into a capture dataset"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``panoscan capture``."""
-    from panoscan.capture import SPLITS, CaptureConfig
-    from panoscan.readers import T_UNITS
+    from panoscan.pipeline.capture import SPLITS, CaptureConfig
+    from panoscan.pipeline.readers import T_UNITS
 
     d = CaptureConfig()
     p.add_argument("events", nargs="+", metavar="EVENTS",
@@ -66,8 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Import each EVENTS into the dataset."""
-    from panoscan.capture import CaptureConfig, capture_scene
-    from panoscan.readers import parse_size
+    from panoscan.pipeline.capture import CaptureConfig, capture_scene
+    from panoscan.pipeline.readers import parse_size
 
     if args.id is not None and len(args.events) > 1:
         raise PanoScanError(f"--id names one scene; {len(args.events)} EVENTS were given (leave --id out)")

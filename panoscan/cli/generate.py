@@ -23,8 +23,8 @@ import tempfile
 import time
 from collections.abc import Iterator
 
-from panoscan.commands._out import emit, say, table
-from panoscan.execution import current_threads, threads_limited, worker_threads
+from panoscan.cli._out import emit, say, table
+from panoscan.pipeline.execution import current_threads, threads_limited, worker_threads
 
 NAME = "generate"
 HELP = "generate a PanoScan dataset (resumable, deterministic, parallel, Dask)"
@@ -71,7 +71,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _config(args: argparse.Namespace):  # noqa: ANN202 - returns GenerateConfig (lazy import)
     from panoscan.config import parse_overrides
-    from panoscan.generate import preset_config
+    from panoscan.pipeline.generate import preset_config
 
     over = {}
     for key in ("n", "source", "sensor", "scan", "renderer", "n_test", "val_fraction", "seed", "gt_height",
@@ -109,8 +109,8 @@ def _parse_value(text: str):  # noqa: ANN202
 
 def run(args: argparse.Namespace) -> int:
     """Generate, resume, or estimate a dataset."""
-    from panoscan.execution import Executor
-    from panoscan.generate import generate
+    from panoscan.pipeline.execution import Executor
+    from panoscan.pipeline.generate import generate
 
     cfg = _config(args)
     executor = Executor(workers=args.workers, scheduler=args.scheduler)
@@ -200,7 +200,7 @@ def _kernel_builds() -> Iterator[dict]:
 def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
     import numpy as np
 
-    from panoscan.generate import iter_expected_frames, make_scene, pending_indices
+    from panoscan.pipeline.generate import iter_expected_frames, make_scene, pending_indices
 
     pending = pending_indices(cfg, args.out)
     if not pending:

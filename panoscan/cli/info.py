@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from panoscan.commands._out import emit
+from panoscan.cli._out import emit
 
 NAME = "info"
 HELP = "summarise a scene file"

@@ -15,7 +15,7 @@ import argparse
 import dataclasses
 import time
 
-from panoscan.commands._out import emit, say
+from panoscan.cli._out import emit, say
 from panoscan.errors import PanoScanError
 
 NAME = "inspect"
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     if args.path is not None:
         if args.source:
             raise PanoScanError("inspect: give a scene file or --source SPEC, not both")
-        from panoscan.inspect_scene import scene_contact_sheet
+        from panoscan.pipeline.inspect_scene import scene_contact_sheet
 
         out, facts = scene_contact_sheet(args.path, args.out)
         cover = (f"coverage {100 * facts['coverage']:.1f} %" if facts.get("coverage") is not None
@@ -82,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
         raise PanoScanError(f"inspect: --height must be an even number >= 4, got {args.height}")
     import numpy as np
 
-    from panoscan.contact_sheet import make_grid, write_png
-    from panoscan.generate import scene_seeds
+    from panoscan.pipeline.contact_sheet import make_grid, write_png
+    from panoscan.pipeline.generate import scene_seeds
     from renderers.color import srgb_encode
     from renderers.sources import open_source
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from panoscan.commands._out import emit
+from panoscan.cli._out import emit
 
 NAME = "leaderboard"
 HELP = "tables (md, csv, latex) or an HTML page from benchmark results"

@@ -1,7 +1,8 @@
 """List registered plugins: methods, renderers, scene sources, metrics.
 
 Listing imports each plugin module to read its declared attributes (``requires``, ``uses_gt_poses``,
-a one-line description); a plugin whose module fails to import is listed with the error.
+a one-line description); a plugin whose module fails to import, or an entry point whose name clashes with
+a built-in or another entry point, is listed with the error (the others stay usable).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import argparse
 import math
 
 from panoscan import registry
-from panoscan.commands._out import emit, table
+from panoscan.cli._out import emit, table
 
 NAME = "ls"
 HELP = "list methods, renderers, scene sources or metrics"
@@ -57,6 +58,8 @@ def _range_text(r: list | None) -> str:
 def run(args: argparse.Namespace) -> int:
     """List one registry group."""
     items = [_describe(args.group, n) for n in registry.names(args.group)]
+    items += [{"name": n, "target": None, "error": f"DuplicateNameError: {why}"}
+              for n, why in registry.problems(args.group).items()]
     header = ["name", "requires"] + (["gt poses"] if args.group == "methods" else [])
     if args.group == "metrics":
         header += ["kind", "better", "range"]

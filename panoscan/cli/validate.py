@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from panoscan.commands._out import emit, say
+from panoscan.cli._out import emit, say
 
 NAME = "validate"
 HELP = "check scene files and datasets against the scene-file schema"

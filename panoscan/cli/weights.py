@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from panoscan.commands._out import emit, say, table
+from panoscan.cli._out import emit, say, table
 
 NAME = "weights"
 HELP = "install or list the weights of the LPIPS and BRISQUE metrics"

@@ -66,7 +66,7 @@ class CaptureConfig:
     trajectory_is_gt: bool = False
 
     def __post_init__(self) -> None:
-        from panoscan.readers import _check_t_unit
+        from panoscan.pipeline.readers import _check_t_unit
 
         if self.split not in SPLITS:
             raise unknown_name("split", self.split, list(SPLITS))
@@ -171,7 +171,7 @@ def _resolve_camera(rec: Any, *, calib: Path | None, calib_sha: str | None, sens
                     size: tuple[int, int] | None, config: CaptureConfig, where: str) -> tuple[Any, str, str]:
     """(camera, sensor name, calibration_source); ``calib_sha`` is the calibration file's sha256."""
     from panoscan.geometry import Camera
-    from panoscan.readers import read_calibration
+    from panoscan.pipeline.readers import read_calibration
 
     if sensor is not None and size is not None:
         raise PanoScanError("give the sensor as --sensor NAME or --size WxH, not both")
@@ -323,13 +323,13 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
     """Import one real recording as ``out_dir/scenes/<scene_id>.h5`` and record it in the dataset.
 
     Args:
-        events: an event file (:func:`panoscan.readers.read_events`), or a folder holding ``events.txt``
+        events: an event file (:func:`panoscan.pipeline.readers.read_events`), or a folder holding ``events.txt``
             (and maybe ``calib.txt`` and ``motion.txt``, used unless ``calib`` / ``angular_velocity``).
         out_dir: the capture dataset folder (created when missing).
-        calib: a calibration file (:func:`panoscan.readers.read_calibration`).
+        calib: a calibration file (:func:`panoscan.pipeline.readers.read_calibration`).
         sensor: a camera preset (its size, and its calibration unless ``calib``).
         size: (width, height) of the sensor (without ``sensor``; then a nominal pinhole unless ``calib``).
-        angular_velocity: a file :func:`panoscan.readers.read_angular_velocity` reads; gives the
+        angular_velocity: a file :func:`panoscan.pipeline.readers.read_angular_velocity` reads; gives the
             rotation-only trajectory.
         scene_id: the scene's id (default: see :func:`default_scene_id`).
         config: import options.
@@ -341,8 +341,8 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
             without ``force``. Nothing already in the dataset is changed then.
     """
     from panoscan.format import SceneWriter, file_sha256
+    from panoscan.pipeline.readers import integrate_angular_velocity, read_angular_velocity, read_events
     from panoscan.provenance import provenance
-    from panoscan.readers import integrate_angular_velocity, read_angular_velocity, read_events
 
     config = config or CaptureConfig()
     out = Path(out_dir)

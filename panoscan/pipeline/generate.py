@@ -34,6 +34,7 @@ from panoscan.dataset import (
 )
 from panoscan.errors import PanoScanError, unknown_name
 from panoscan.provenance import provenance
+from renderers.base import Renderer
 
 __all__ = [
     "MANIFEST_SCHEMA_VERSION", "SPLITS", "GenerateConfig", "PRESETS", "preset_config", "scene_id",
@@ -280,7 +281,7 @@ def _renderer(cfg: GenerateConfig) -> Any:
 
 
 def _takes(fn: Any, name: str) -> bool:
-    """Whether ``fn`` has a parameter ``name`` (optional parts of the plugin APIs)."""
+    """Whether ``fn`` has a parameter ``name`` (a scene source's optional ``visible``)."""
     try:
         return name in inspect.signature(fn).parameters
     except (TypeError, ValueError):
@@ -288,8 +289,8 @@ def _takes(fn: Any, name: str) -> bool:
 
 
 def _fills(renderer: Any) -> bool:
-    """Whether ``renderer.render`` takes an ``out`` array to fill (an optional part of the renderer API)."""
-    return _takes(renderer.render, "out")
+    """Whether ``renderer.render`` takes an ``out`` array to fill: every :class:`renderers.base.Renderer` does."""
+    return isinstance(renderer, Renderer)
 
 
 def preflight(cfg: GenerateConfig) -> None:
@@ -362,9 +363,9 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     ``max_frames`` stops after that many frames (used by ``--dry-run`` to calibrate); such a scene is
     not a dataset scene. Memory is bounded by one chunk of frames and one panorama, whatever the scan length.
     """
-    from panoscan.execution import check_interrupt
     from panoscan.format import SceneWriter, file_sha256
     from panoscan.geometry import coverage_mask
+    from panoscan.pipeline.execution import check_interrupt
     from renderers.gt import gt_luma
     from renderers.sampling import plan_render_times
     from simulator import EventSimulator
@@ -585,7 +586,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
     Complete scenes with valid checksums are kept; partial files are removed and redone; a scene that
     fails is recorded in the manifest with its error, and the others go on.
     """
-    from panoscan.execution import Executor, WorkerDied, interruptible, run_tasks
+    from panoscan.pipeline.execution import Executor, WorkerDied, interruptible, run_tasks
 
     executor = executor or Executor()
     out = Path(out_dir)
@@ -690,7 +691,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
                 partial.unlink()
             except OSError:
                 pass
-    from panoscan.dataset_card import write_card
+    from panoscan.pipeline.dataset_card import write_card
 
     write_card(out, final, command=command)
     return GenerateReport(out, done, skipped, failed, time.perf_counter() - started, final, redone)

@@ -49,7 +49,7 @@ def import_mitsuba(variant: str = "llvm_ad_rgb", fallback: str = "scalar_rgb") -
 
 
 def _follow_thread_budget() -> None:
-    """Give Dr.Jit the thread count numba has here: the budget of this worker (``panoscan.execution``).
+    """Give Dr.Jit the thread count numba has here: the budget of this worker (``panoscan.pipeline.execution``).
 
     Dr.Jit otherwise starts one thread per core in every process, so K generate workers ran K times the
     machine's cores while rendering, and a one-thread worker spent ~20 % more CPU on a panorama.

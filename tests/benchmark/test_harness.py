@@ -466,7 +466,7 @@ def test_undefined_metric_is_a_result_not_a_failure(data, tmp_path, capsys):
 def test_help_examples_use_real_scene_ids():
     import re
 
-    from panoscan.commands import bench, leaderboard
+    from panoscan.cli import bench, leaderboard
 
     for mod in (bench, leaderboard):
         examples = mod.__doc__.split("Examples:", 1)[1].strip("\n").split("\n\n", 1)[0]

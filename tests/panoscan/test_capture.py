@@ -12,13 +12,13 @@ import h5py
 import numpy as np
 import pytest
 
-from panoscan.capture import CaptureConfig, capture_scene, default_pano_shape, load_capture_manifest
 from panoscan.cli import main
 from panoscan.errors import PanoScanError
 from panoscan.events import EVENT_DTYPE
 from panoscan.format import Scene, SceneWriter, file_sha256, validate
 from panoscan.geometry import Camera, quat_angle, rotvec_to_quat
-from panoscan.readers import (
+from panoscan.pipeline.capture import CaptureConfig, capture_scene, default_pano_shape, load_capture_manifest
+from panoscan.pipeline.readers import (
     AngularVelocity,
     detect_format,
     integrate_angular_velocity,
@@ -485,7 +485,7 @@ def test_inspect_capture_and_events_only_files(tmp_path, rng, capsys):
 
 
 def test_sensor_images_and_rate_are_exact():
-    from panoscan.inspect_scene import event_rate, sensor_event_images
+    from panoscan.pipeline.inspect_scene import event_rate, sensor_event_images
 
     ev = np.zeros(5, EVENT_DTYPE)
     ev["x"], ev["y"], ev["p"], ev["t"] = [0, 0, 3, 3, 1], [0, 0, 2, 2, 1], [1, -1, 1, 1, -1], [0, 10, 20, 30, 39]
@@ -591,7 +591,7 @@ def test_real_ecd_end_to_end(ecd_root, tmp_path, capsys):
         info = json.loads(capsys.readouterr().out)
         assert info["gt"] is None and info["trajectory"]["samples"] > 10 and info["attrs"]["content"] == "capture"
         assert main(["inspect", str(scene), "--out", str(tmp_path / f"{clip}.png"), "-q"]) == 0
-    from benchmark.harness import _scene_info
+    from benchmark.scoring import scene_info as _scene_info
 
     info = _scene_info("poster_rotation", ds / "scenes" / "poster_rotation.h5")
     assert info.real and not info.has_gt and info.pano_shape == (640, 1280)

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from panoscan.cli import main
-from panoscan.execution import Executor
-from panoscan.generate import generate, preset_config, scene_id, scene_split
+from panoscan.pipeline.execution import Executor
+from panoscan.pipeline.generate import generate, preset_config, scene_id, scene_split
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -393,7 +393,7 @@ def test_dry_run_estimates_and_writes_nothing(tmp_path, capsys):
     assert est["source_seconds_per_scene"] >= est["calibration_stages_first"]["source"]
     assert est["calibration_stages_first"]["source"] > est["calibration_stages"]["source"]  # reused
     # calibrated at the thread share of one of the 2 tasks, and the caller's thread count is restored
-    from panoscan.execution import worker_threads
+    from panoscan.pipeline.execution import worker_threads
 
     threads_before = numba.get_num_threads()
     assert est["calibration_threads"] == worker_threads(2)
@@ -456,7 +456,7 @@ def test_dry_run_says_what_the_world_paid_in_kernel_builds(tmp_path, capsys):
 
 
 def test_kernel_note_names_what_the_estimate_holds():
-    from panoscan.commands.generate import _kernel_note
+    from panoscan.cli.generate import _kernel_note
 
     assert _kernel_note({}) == [] and _kernel_note({"compiled": 0, "from_disk_cache": 0, "compile_seconds": 0.0}) == []
     cached = _kernel_note({"compiled": 2, "from_disk_cache": 30, "compile_seconds": 0.01})
@@ -565,7 +565,7 @@ def test_bad_names_fail_before_anything_is_written(tmp_path, capsys):
 
 
 def test_config_hash_covers_the_defaults_of_the_parts(tiny_dataset, monkeypatch, capsys):
-    import panoscan.generate as gen
+    import panoscan.pipeline.generate as gen
     from renderers.remap import RemapConfig
     from simulator import SimulatorConfig
 
@@ -590,8 +590,8 @@ def test_sources_that_render_in_part_get_the_band_the_scan_sees():
     import numpy as np
 
     from panoscan.errors import PanoScanError
-    from panoscan.generate import VISIBLE_MARGIN, _check_full_rows, _visible_hint
     from panoscan.geometry import Camera, view_extent
+    from panoscan.pipeline.generate import VISIBLE_MARGIN, _check_full_rows, _visible_hint
     from panoscan.trajectories import sample_scan
 
     class Partial:
@@ -622,7 +622,7 @@ def test_sources_that_render_in_part_get_the_band_the_scan_sees():
 
 def test_full_panoramas_flag_sets_the_config():
     from panoscan.cli import build_parser
-    from panoscan.commands.generate import _config
+    from panoscan.cli.generate import _config
 
     args = build_parser().parse_args(["generate", "--out", "x", "--preset", "tiny", "--full-panoramas"])
     assert _config(args).full_panoramas is True
@@ -630,7 +630,7 @@ def test_full_panoramas_flag_sets_the_config():
 
 
 def test_a_lost_keyboard_interrupt_is_raised_again():
-    from panoscan.execution import check_interrupt, interruptible
+    from panoscan.pipeline.execution import check_interrupt, interruptible
 
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:

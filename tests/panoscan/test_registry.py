@@ -61,10 +61,42 @@ def test_entry_point_clash_with_builtin(monkeypatch):
 
     monkeypatch.setattr(registry.metadata, "entry_points", lambda group: [EP()] if group == "panoscan.renderers" else [])
     try:
-        with pytest.raises(DuplicateNameError, match="clashes"):
-            registry.entries("renderers")
+        assert registry.entries("renderers")["zz-ep"] == "json:dumps"  # the built-in stays, the others too
+        assert "remap" in registry.names("renderers")
+        assert "clashes" in registry.problems("renderers")["zz-ep"]
     finally:
         registry._cache.pop("renderers", None)
+
+
+def test_clashing_entry_point_does_not_break_ls_or_bench(monkeypatch, capsys):
+    """A third-party method named like a built-in is listed with its error; every other method still runs."""
+    import json
+
+    from panoscan.cli import main
+
+    class EP:
+        name, value = "gray", "someone_else.plugin:Gray"
+
+    class Twin:
+        name, value = "zz-twin", "a:B"
+
+    class Twin2:
+        name, value = "zz-twin", "c:D"
+
+    monkeypatch.setattr(registry.metadata, "entry_points",
+                        lambda group: [EP(), Twin(), Twin2()] if group == "panoscan.methods" else [])
+    registry._cache.pop("methods", None)
+    try:
+        assert main(["ls", "methods", "--json"]) == 0
+        rows = {(r["name"], r["target"]): r for r in json.loads(capsys.readouterr().out)}
+        assert "error" not in rows[("gray", "baselines.gray:Gray")]
+        assert "clashes with the built-in" in rows[("gray", None)]["error"]
+        assert "registered twice" in rows[("zz-twin", None)]["error"]
+        assert "accumulate" in registry.names("methods")
+        with pytest.raises(DuplicateNameError, match="registered twice"):
+            registry.get("methods", "zz-twin")
+    finally:
+        registry._cache.pop("methods", None)
 
 
 def test_entry_point_is_found(monkeypatch):

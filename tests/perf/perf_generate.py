@@ -26,9 +26,9 @@ import tempfile
 
 CHILD = r"""
 import json, resource, sys, time
-from panoscan.execution import limit_threads
+from panoscan.pipeline.execution import limit_threads
 limit_threads(1)
-from panoscan.generate import preset_config, make_scene
+from panoscan.pipeline.generate import preset_config, make_scene
 args = json.loads(sys.argv[1])
 extra = {"max_px": args["max_px"]} if args["max_px"] is not None else {}
 cfg = preset_config("paper", n=1, n_test=0, scan="yaw-sweep", source=args["source"],

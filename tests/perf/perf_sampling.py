@@ -86,7 +86,7 @@ def main() -> None:
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args()
 
-    from panoscan.generate import resolve_sensor
+    from panoscan.pipeline.generate import resolve_sensor
     from panoscan.trajectories import sample_scan
     from renderers.sampling import plan_render_times
     from renderers.sources import open_source

@@ -44,7 +44,7 @@ ABLATIONS: dict[str, dict[str, float]] = {
 
 def scene_clip(source: str, index: int, start: int, n: int) -> tuple[np.ndarray, np.ndarray, object]:
     """Frames ``start .. start + n`` of scene ``index`` as ``generate`` renders them, their times, its config."""
-    from panoscan import generate as G
+    from panoscan.pipeline import generate as G
     from renderers.sampling import plan_render_times
 
     cfg = G.preset_config("paper", n=1, n_test=0, scan="yaw-sweep", source=source,
@@ -84,7 +84,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json")
     args = ap.parse_args()
-    from panoscan.execution import limit_threads
+    from panoscan.pipeline.execution import limit_threads
 
     limit_threads(1)
     frames, t, cfg = scene_clip(args.source, args.scene, args.start, args.frames)

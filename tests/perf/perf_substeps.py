@@ -47,7 +47,7 @@ def main() -> None:
     from perf_sampling import compare
 
     from panoscan.events import concat_events
-    from panoscan.generate import resolve_sensor
+    from panoscan.pipeline.generate import resolve_sensor
     from panoscan.trajectories import sample_scan
     from renderers import create
     from renderers.sampling import plan_render_times

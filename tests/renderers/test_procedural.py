@@ -114,7 +114,7 @@ def test_render_uses_the_worker_thread_budget_with_identical_pixels(source: Proc
     before = (numba.get_num_threads(), dr.thread_count())
     try:
         dr.set_thread_count(2)
-        numba.set_num_threads(1)  # what panoscan.execution.limit_threads gives a one-thread worker
+        numba.set_num_threads(1)  # what panoscan.pipeline.execution.limit_threads gives a one-thread worker
         one = source.panorama(0, 11, family="street")
         assert dr.thread_count() == 1  # Dr.Jit follows it instead of one thread per core
     finally:
@@ -176,7 +176,7 @@ def test_cli_inspect_missing_scene_file_is_one_line(tmp_path, capsys) -> None:
 
 
 def test_make_grid_layout() -> None:
-    from panoscan.contact_sheet import make_grid
+    from panoscan.pipeline.contact_sheet import make_grid
 
     imgs = [np.full((10, 20, 3), k / 4, np.float32) for k in range(5)]
     sheet = make_grid(imgs, [f"#{k}" for k in range(5)], cols=3, gap=2)
