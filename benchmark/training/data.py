@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from panoscan.dataset import open_dataset, scene_checksums
 from panoscan.errors import PanoScanError
 
 __all__ = ["SceneRef", "TrainingData", "training_data"]
@@ -41,12 +42,6 @@ class TrainingData:
     identity: dict[str, Any]
 
 
-def _open(data_dir: Path) -> Any:
-    from benchmark.harness import open_dataset
-
-    return open_dataset(data_dir)
-
-
 def training_data(data_dir: str | os.PathLike[str], *, require_val: bool = True) -> TrainingData:
     """Open a dataset folder's train and val splits for training.
 
@@ -58,13 +53,11 @@ def training_data(data_dir: str | os.PathLike[str], *, require_val: bool = True)
         PanoScanError: not a dataset folder, an empty train (or val) split, or a listed scene that is missing
             or not complete.
     """
-    from benchmark.harness import scene_checksums
-
-    ds = _open(Path(data_dir))
+    ds = open_dataset(Path(data_dir))
     refs: dict[str, tuple[SceneRef, ...]] = {}
     sizes: dict[str, int] = {}
     for split in ("train", "val"):
-        ids = ds.split(split) if (ds.root / "splits" / f"{split}.txt").is_file() else []
+        ids = ds.split(split) if ds.has_split(split) else []
         bad = ds.incomplete(ids)
         if bad:
             raise PanoScanError(f"{ds.root}: {len(bad)} {split} scene(s) are missing or not complete "
