@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from benchmark.gauge import DEFAULT_GAUGE, GAUGES
 from panoscan.errors import PanoScanError, unknown_name
 
 __all__ = ["ALIGNMENTS", "BenchConfig", "add_cli_arguments", "from_cli"]
@@ -43,6 +44,8 @@ class BenchConfig:
         out: the results root.
         metrics: metric names; None = every registered metric that can be loaded.
         alignment: one of :data:`ALIGNMENTS`, before full-reference metrics.
+        gauge: ``trajectory`` (a method's own trajectory's world frame is aligned onto the ground truth's
+            before scoring, :mod:`benchmark.gauge`) or ``none`` (scored in the frame it returned).
         label: the results folder and leaderboard row name; None = :attr:`run_label`'s default.
         threads: when set (>= 1), OMP/MKL/OpenBLAS/Numba thread counts of each child.
         scene_images: store the ground truth and event image of each scene for the leaderboard's grid.
@@ -73,8 +76,13 @@ class BenchConfig:
     alignment: str = field(default="none", metadata=_cli(
         "--alignment", "alignment before full-reference metrics (default {default}, the paper's protocol)",
         choices=ALIGNMENTS))
+    gauge: str = field(default=DEFAULT_GAUGE, metadata=_cli(
+        "--gauge", "world frame of a method that returns its own trajectory: 'trajectory' re-samples its "
+                   "panorama into the ground truth's frame before scoring (default {default}), 'none' scores "
+                   "it as returned", choices=GAUGES))
     label: str | None = field(default=None, metadata=_cli(
-        "--label", "results folder / leaderboard row name (default: method, with @ALIGNMENT unless none)"))
+        "--label", "results folder / leaderboard row name (default: method, with @ALIGNMENT unless none, "
+                   "@gauge-none with --gauge none)"))
     threads: int | None = field(default=None, metadata=_cli(
         "--threads", "thread count (OMP/MKL/Numba), >= 1, of each scene's process (default: the libraries')",
         type=int, metavar="N"))
@@ -90,6 +98,8 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if self.alignment not in ALIGNMENTS:
             raise unknown_name("alignment", self.alignment, ALIGNMENTS)
+        if self.gauge not in GAUGES:
+            raise unknown_name("gauge", self.gauge, GAUGES)
         if int(self.workers) < 1:
             raise PanoScanError(f"workers must be >= 1, got {self.workers}")
         object.__setattr__(self, "workers", int(self.workers))
@@ -108,10 +118,14 @@ class BenchConfig:
 
     @property
     def run_label(self) -> str:
-        """The label: given, else the method name with ``@<alignment>`` unless the alignment is ``none``."""
+        """The label: given, else the method name (+ ``@<alignment>``, + ``@gauge-none`` when not the defaults).
+
+        An unaligned run (``gauge="none"``) thus never overwrites an aligned one.
+        """
         if self.label:
             return self.label
-        return self.method if self.alignment == "none" else f"{self.method}@{self.alignment}"
+        label = self.method if self.alignment == "none" else f"{self.method}@{self.alignment}"
+        return label if self.gauge == DEFAULT_GAUGE else f"{label}@gauge-{self.gauge}"
 
 
 def add_cli_arguments(p: argparse.ArgumentParser) -> None:

@@ -57,7 +57,8 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
                   out_dir: str | Path | None = None, metrics: Sequence[str] | None = None,
                   alignment: str = "none", *, label: str | None = None, threads: int | None = None,
                   scene_images: bool = True, progress: bool | Callable[[dict[str, Any]], None] = False,
-                  rescore: bool = False, force: bool = False, complete_only: bool = False) -> RunResult:
+                  rescore: bool = False, force: bool = False, complete_only: bool = False,
+                  gauge: str = "trajectory") -> RunResult:
     """Run a registered method over a split, score it and write the result files.
 
     The keyword form of :func:`run`: the arguments are the fields of :class:`BenchConfig` (``data_dir`` is
@@ -73,7 +74,7 @@ def run_benchmark(method_name: str, data_dir: str | Path, split: str = "test", s
     cfg = BenchConfig(method=method_name, data=data_dir, split=split,
                       scene_ids=None if scene_ids is None else tuple(scene_ids), method_args=method_args,
                       workers=workers, timeout_s=timeout_s, out="results" if out_dir is None else out_dir,
-                      metrics=None if metrics is None else tuple(metrics), alignment=alignment, label=label,
+                      metrics=None if metrics is None else tuple(metrics), alignment=alignment, gauge=gauge, label=label,
                       threads=threads, scene_images=scene_images, rescore=rescore, force=force,
                       complete_only=complete_only)
     return run(cfg, progress=progress)
@@ -109,7 +110,8 @@ def run(cfg: BenchConfig, progress: bool | Callable[[dict[str, Any]], None] = Fa
              Scoring(metrics=metric_objs, alignment=cfg.alignment, explicit=cfg.metrics is not None,
                      contexts=ContextCache(out_root / ".cache" / ds.name),
                      mdir=out_root / ds.name / cfg.split / cfg.run_label, scenes_dir=out_root / ds.name / "_scenes",
-                     scene_images=cfg.scene_images))
+                     scene_images=cfg.scene_images, gauge=cfg.gauge,
+                     uses_gt_poses=bool(method.get("uses_gt_poses", False))))
     todo, to_rescore, replaced = r.plan(ids)
     r.execute(todo, to_rescore, progress, len(ids))
     included, stale, not_run = r.collect(split_ids, dataset_missing)
@@ -132,12 +134,12 @@ class _Run:
         self.mdir = scoring.mdir
         self.mdir.joinpath("reconstructions").mkdir(parents=True, exist_ok=True)
         self.prov = provenance()
-        self.key, self.mkey = run_key(method, cfg.alignment, specs), method_key(method)
+        self.key, self.mkey = run_key(method, cfg.alignment, specs, cfg.gauge), method_key(method)
         self.records: dict[str, dict[str, Any]] = {}
         self.base = {"schema_version": RESULT_SCHEMA_VERSION, "kind": "panoscan.result", "dataset": ds.name,
                      "data_dir": str(ds.root.resolve()), "dataset_identity": ds.identity(), "split": cfg.split,
                      "method": method, "label": cfg.run_label, "run_key": self.key, "method_key": self.mkey,
-                     "alignment": cfg.alignment, "metric_specs": specs}
+                     "alignment": cfg.alignment, "gauge": cfg.gauge, "metric_specs": specs}
         self._bar: Any = None
         self._notify: Callable[[dict[str, Any]], None] | None = None
 

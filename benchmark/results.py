@@ -33,14 +33,15 @@ def _method_fields(method: dict[str, Any]) -> dict[str, Any]:
     return {"method": method["name"], "version": method["version"], "config": method["config"]}
 
 
-def run_key(method: dict[str, Any], alignment: str, specs: Mapping[str, Mapping[str, Any]]) -> str:
-    """The rerun key: a hash of method name, version, configuration, alignment and metric set.
+def run_key(method: dict[str, Any], alignment: str, specs: Mapping[str, Mapping[str, Any]],
+            gauge: str = "trajectory") -> str:
+    """The rerun key: a hash of method name, version, configuration, alignment, gauge and metric set.
 
     ``specs`` are the metrics' (:func:`metric_specs`); a metric whose ``version`` is not "1" enters as
     ``name@version``, so a changed metric makes stored results score again.
     """
     names = [n if str(spec.get("version", "1")) == "1" else f"{n}@{spec['version']}" for n, spec in specs.items()]
-    return _key({**_method_fields(method), "alignment": alignment, "metrics": sorted(names)})
+    return _key({**_method_fields(method), "alignment": alignment, "gauge": gauge, "metrics": sorted(names)})
 
 
 def method_key(method: dict[str, Any]) -> str:
@@ -123,7 +124,7 @@ def summarize(base: dict[str, Any], ids: list[str], records: dict[str, dict[str,
                           "metric_undefined": rec.get("metric_undefined", {}),
                           "timings": tim, "peak_memory_mb": rec.get("peak_memory_mb"),
                           "reconstruction": rec.get("reconstruction"), "skipped": bool(rec.get("skipped")),
-                          "poses": (rec.get("scene") or {}).get("poses")}
+                          "poses": (rec.get("scene") or {}).get("poses"), "gauge": rec.get("gauge")}
         if status != "ok":
             err = rec.get("error") or {}
             failures.append({"scene_id": sid, "status": status, "type": err.get("type"),

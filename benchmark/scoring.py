@@ -194,9 +194,16 @@ def _call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> tuple[Any, list[
 
 def score_reconstruction(recon: Reconstruction, scene_file: Any, info: SceneInfo, metrics: dict[str, Any],
                          alignment: str, explicit: bool, contexts: ContextCache | None = None,
-                         info_out: dict[str, Any] | None = None
+                         info_out: dict[str, Any] | None = None, *, gauge: str = "trajectory",
+                         uses_gt_poses: bool = False
                          ) -> tuple[dict[str, float | None], dict[str, str]]:
     """Score one validated reconstruction with every applicable metric.
+
+    Gauge alignment (:mod:`benchmark.gauge`) comes first: with ``gauge="trajectory"``, a reconstruction
+    that carries its own trajectory, of a method that does not use GT poses, on a scene with GT poses, has
+    its luma and mask re-sampled into the ground-truth frame (``R0`` fitted on the trajectories) before the
+    full-reference and reference-free metrics; trajectory metrics see the trajectory as returned. Any
+    other reconstruction is scored in the frame it returned, which must be the ground truth's.
 
     Args:
         recon: the validated reconstruction.
@@ -206,8 +213,11 @@ def score_reconstruction(recon: Reconstruction, scene_file: Any, info: SceneInfo
         alignment: the alignment mode before full-reference metrics.
         explicit: the metrics were named by the user (reference-free ones then run on every scene).
         contexts: the per-scene cache of reference-free contexts.
-        info_out: receives ``alignment`` (the fitted alignment's record) and ``undefined`` (name -> reason
-            of the metrics that returned NaN with a ``MetricWarning``) when given.
+        info_out: receives ``alignment`` (the fitted alignment's record), ``gauge`` (the fitted gauge's
+            record, :meth:`benchmark.gauge.GaugeFit.to_dict`, or ``{"mode": "none", "reason": ...}``) and
+            ``undefined`` (name -> reason of the metrics that returned NaN with a ``MetricWarning``) when given.
+        gauge: ``trajectory`` or ``none`` (:data:`benchmark.gauge.GAUGES`).
+        uses_gt_poses: whether the method declares ``uses_gt_poses`` (then it works in the GT frame).
 
     Returns:
         (name -> value or None when it failed or is undefined, name -> "Type: message" of the failures).
@@ -215,9 +225,32 @@ def score_reconstruction(recon: Reconstruction, scene_file: Any, info: SceneInfo
         its reason in ``info_out["undefined"]``, not a failure. Metrics that do not apply to the scene (no
         ground truth, no trajectory, synthetic scene for a reference-free metric) are absent from all.
     """
+    from benchmark.gauge import align_to_gt, gauge_applies
     from benchmark.metrics.full_reference import MetricWarning
 
     info_out = info_out if info_out is not None else {}
+    applies = gauge_applies(gauge, has_trajectory=recon.trajectory is not None, uses_gt_poses=uses_gt_poses,
+                            has_gt_poses=info.has_gt_poses)
+    if not applies:
+        why = ("--gauge none" if gauge == "none" else "no trajectory returned" if recon.trajectory is None
+               else "the method uses ground-truth poses" if uses_gt_poses else "the scene has no ground-truth poses")
+        info_out["gauge"] = {"mode": "none", "reason": why}
+    framed: dict[str, Any] = {}  # the luma and mask in the ground-truth frame, or the fit's error, once
+
+    def in_gt_frame() -> tuple[np.ndarray, np.ndarray]:
+        if not applies:
+            return recon.luma, recon.mask
+        if not framed:
+            try:
+                luma, mask, fit = align_to_gt(recon.luma, recon.mask, recon.trajectory, scene_file.trajectory)
+                framed["value"] = (luma, mask)
+                info_out["gauge"] = fit.to_dict()
+            except Exception as exc:  # every metric that needs the frame records it
+                framed["error"] = PanoScanError(f"gauge alignment failed: {type(exc).__name__}: {exc}")
+                info_out["gauge"] = {"mode": "trajectory", "error": str(framed["error"])}
+        if "error" in framed:
+            raise framed["error"]
+        return framed["value"]
     contexts = contexts or ContextCache()
     values: dict[str, float | None] = {}
     errors: dict[str, str] = {}
@@ -236,15 +269,17 @@ def score_reconstruction(recon: Reconstruction, scene_file: Any, info: SceneInfo
                 if gt is None:
                     gt = (np.asarray(scene_file.gt_luma, dtype=np.float32),
                           np.asarray(scene_file.gt_mask).astype(bool))
-                mask = gt[1] & recon.mask
+                luma, rmask = in_gt_frame()
+                mask = gt[1] & rmask
                 if not mask.any():
-                    raise PanoScanError("the ground-truth mask and the method's mask do not overlap")
+                    raise PanoScanError("the ground-truth mask and the method's mask do not overlap"
+                                        + (" after gauge alignment" if applies else ""))
                 if aligned is None:
-                    aligned = recon.luma
+                    aligned = luma
                     if alignment != "none":
                         from benchmark.metrics.full_reference import align
 
-                        out = align(recon.luma, gt[0], mask, alignment)
+                        out = align(luma, gt[0], mask, alignment)
                         out, align_info = out if isinstance(out, tuple) else (out, {"mode": alignment})
                         aligned = np.clip(np.asarray(out, dtype=np.float32), 0.0, 1.0)
                         info_out["alignment"] = align_info
@@ -253,7 +288,8 @@ def score_reconstruction(recon: Reconstruction, scene_file: Any, info: SceneInfo
                 if not (info.real or explicit) or info.poses == "none":
                     continue  # synthetic scenes unless asked; never without poses to map the events
                 ctx = contexts.get(info.path, info.pano_shape)
-                value = _call(metric.fn, recon.luma, ctx, mask=recon.mask)
+                luma, rmask = in_gt_frame()  # the events are mapped with the scene's stored poses
+                value = _call(metric.fn, luma, ctx, mask=rmask)
             elif kind == "trajectory":
                 if recon.trajectory is None or not info.has_gt_poses:
                     continue
@@ -291,6 +327,8 @@ class Scoring:
     mdir: Path
     scenes_dir: Path
     scene_images: bool
+    gauge: str = "trajectory"
+    uses_gt_poses: bool = False
 
 
 def stored_npz(mdir: Path, rec: dict[str, Any]) -> Path | None:
@@ -316,7 +354,7 @@ def score(recon: Reconstruction, info: SceneInfo, sc: Scoring, npz_src: Path | N
     with SceneFile(info.path) as sf:
         extra_info: dict[str, Any] = {}
         values, errors = score_reconstruction(recon, sf, info, sc.metrics, sc.alignment, sc.explicit, sc.contexts,
-                                              extra_info)
+                                              extra_info, gauge=sc.gauge, uses_gt_poses=sc.uses_gt_poses)
         if sc.scene_images:
             note = save_scene_images(sc.scenes_dir / info.scene_id, sf, info)
     scoring_s = time.perf_counter() - t0
@@ -336,7 +374,8 @@ def score(recon: Reconstruction, info: SceneInfo, sc: Scoring, npz_src: Path | N
            "scoring_s": scoring_s,
            "reconstruction": {**images, "mask_fraction": float(recon.mask.mean()),
                               "has_trajectory": recon.trajectory is not None},
-           "alignment_fit": extra_info.get("alignment", {"mode": sc.alignment})}
+           "alignment_fit": extra_info.get("alignment", {"mode": sc.alignment}),
+           "gauge": extra_info.get("gauge", {"mode": "none", "reason": "not scored"})}
     if note:
         out["notes"] = note
     return out

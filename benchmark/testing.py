@@ -19,7 +19,7 @@ import numpy as np
 from benchmark.api import Method, Reconstruction, Scene
 
 __all__ = ["FailingMethod", "SlowMethod", "BadShapeMethod", "PeekingMethod", "StagedMethod", "MemoryMethod",
-           "EchoTrajectoryMethod", "TEST_METHODS", "TEST_METRICS", "FLAKY_ENV", "flaky_metric", "undefined_metric",
+           "EchoTrajectoryMethod", "OwnFrameGTMethod", "TEST_METHODS", "TEST_METRICS", "FLAKY_ENV", "flaky_metric", "undefined_metric",
            "register_test_methods", "unregister_test_methods", "make_tiny_dataset", "tiny_events"]
 
 
@@ -136,10 +136,45 @@ class EchoTrajectoryMethod(Method):
         return Reconstruction(luma=np.full(scene.pano_shape, 0.5, dtype=np.float32), trajectory=(t_us, q))
 
 
+@dataclass(frozen=True)
+class OwnFrameConfig:
+    """Attributes: mask: return the (rotated) coverage mask; False: every pixel valid."""
+
+    mask: bool = True
+
+
+class OwnFrameGTMethod(Method):
+    """A perfect self-localising method in its own world frame (first pose = identity), for gauge tests.
+
+    Cheats on purpose, behind the API: it opens the scene file for the ground-truth luma, mask and
+    trajectory, and returns them in the frame ``d_own = R0 d_gt`` with ``R0 = R_gt(t_0)^T`` (luma cubic,
+    mask conservatively re-sampled) with the trajectory ``R0 R_gt(t)``. It declares no GT poses, so the
+    harness gauge-aligns it; unaligned, it scores badly.
+    """
+
+    name = "test-ownframe"
+    uses_gt_poses = False
+    Config = OwnFrameConfig
+
+    def reconstruct(self, scene: Scene) -> Reconstruction:
+        """The ground truth in the method's own frame."""
+        from panoscan.format import Scene as SceneFile
+        from panoscan.geometry import matrix_to_quat, quat_to_matrix, rotate_mask, rotate_pano, so3_log
+
+        with SceneFile(scene._path) as f:
+            gt, gm, (t_us, q) = np.asarray(f.gt_luma, np.float64), f.gt_mask.astype(bool), f.trajectory
+        Rg = quat_to_matrix(q)
+        R0 = Rg[0].T
+        luma = np.clip(rotate_pano(gt, R0, order=3), 0.0, 1.0).astype(np.float32)
+        mask = rotate_mask(gm, R0) if self.config.mask else None
+        return Reconstruction(luma=luma, mask=mask, trajectory=(t_us, matrix_to_quat(R0[None] @ Rg)),
+                              extra={"R0_rotvec_deg": [float(x) for x in np.degrees(so3_log(R0))]})
+
+
 #: name -> ``module:attr`` of every test double.
 TEST_METHODS: dict[str, str] = {cls.name: f"{__name__}:{cls.__name__}" for cls in
                                 (FailingMethod, SlowMethod, BadShapeMethod, PeekingMethod, StagedMethod,
-                                 MemoryMethod, EchoTrajectoryMethod)}
+                                 MemoryMethod, EchoTrajectoryMethod, OwnFrameGTMethod)}
 
 
 # ------------------------------------------------------------------------------------------- test metrics

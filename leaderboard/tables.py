@@ -328,10 +328,34 @@ def poses_note(runs: list[Run]) -> str | None:
             "they are IMU-derived estimates")
 
 
+def gauge_note(runs: list[Run]) -> str | None:
+    """The note on gauge alignment: which runs' scores were taken in the ground-truth frame by a fitted R0.
+
+    A method that estimates its own trajectory works in its own world frame; the harness fits the rotation
+    R0 between that trajectory and the ground truth's and re-samples the panorama into the ground-truth
+    frame before scoring (``bench --gauge trajectory``, the default). Runs scored with ``--gauge none``
+    although they returned a trajectory are named.
+    """
+    def fitted(r: Run) -> int:
+        return sum(1 for rec in r.per_scene.values() if (rec.get("gauge") or {}).get("mode") == "trajectory")
+
+    aligned = [r.label for r in runs if fitted(r)]
+    unaligned = [r.label for r in runs if r.summary.get("gauge") == "none"
+                 and any((rec.get("reconstruction") or {}).get("has_trajectory") for rec in r.per_scene.values())]
+    notes = []
+    if aligned:
+        notes.append(f"gauge-aligned: {', '.join(aligned)} estimate their own trajectory; their panoramas are "
+                     "re-sampled into the ground truth's world frame by the rotation R0 fitted between their "
+                     "trajectory and the ground truth's (least squares on SO(3); R0 per scene in the result "
+                     "files) before scoring")
+    if unaligned:
+        notes.append(f"not gauge-aligned (--gauge none): {', '.join(unaligned)}, scored in their own world frame")
+    return "; ".join(notes) or None
+
+
 def _run_notes(runs: list[Run], split_ids: list[str]) -> list[str]:
-    """The notes every table of a group carries: the dagger, partial runs, scenes the dataset lacks."""
-    note = poses_note(runs)
-    notes = [note] if note else []
+    """The notes every table of a group carries: the dagger, gauge alignment, partial runs, missing scenes."""
+    notes = [n for n in (poses_note(runs), gauge_note(runs)) if n]
     notes += _partial_note(runs, split_ids)
     gone = missing_from_dataset(runs)
     if gone:

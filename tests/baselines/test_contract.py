@@ -11,6 +11,7 @@ from scipy.ndimage import binary_dilation
 
 from benchmark import Method, Reconstruction, ReconstructionError, Scene
 from benchmark.api import GT_POSE_ATTRS, PUBLIC_ATTRS, GTPoseAccessError, timer
+from benchmark.gauge import align_to_gt
 from benchmark.testing import PeekingMethod, make_tiny_dataset
 from panoscan import registry
 from panoscan.errors import PanoScanError
@@ -64,8 +65,14 @@ def test_registered_method_contract(name, tiny):
     assert out.luma.shape == PANO and out.luma.dtype == np.float32
     assert np.isfinite(out.luma).all() and out.luma.min() >= 0 and out.luma.max() <= 1
     assert out.mask.shape == PANO and out.mask.dtype == bool and out.mask.any()
-    # a method's valid region must overlap the scanned region
-    assert (out.mask & gt_mask).sum() >= 0.5 * gt_mask.sum()
+    # a method's valid region must overlap the scanned region, in the ground truth's frame: a method that
+    # returns its own trajectory (and no GT poses) is gauge-aligned first, as the harness scores it
+    mask = out.mask
+    if out.trajectory is not None and not cls.uses_gt_poses:
+        with SceneFile(path) as f:
+            _, mask, fit = align_to_gt(out.luma, out.mask, out.trajectory, f.trajectory)
+        assert fit.n_poses > 0
+    assert (mask & gt_mask).sum() >= 0.5 * gt_mask.sum()
     for k, v in {**method.stage_timings, **out.timings}.items():
         assert isinstance(k, str) and v >= 0
     json.dumps(out.extra)

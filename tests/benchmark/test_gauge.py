@@ -170,3 +170,59 @@ def test_one_time_rule_for_reconstructions_and_trajectory_metrics(times, ok):
                               trajectory=(np.array([5, 3], np.uint64), np.tile([1.0, 0, 0, 0], (2, 1))))
     with pytest.raises(ReconstructionError, match="strictly increasing"):
         unsigned.validated(PANO)  # no unsigned wrap-around
+
+
+# ---------------------------------------------------------------------------------------------- the harness
+@pytest.fixture(scope="module")
+def bench_data(tmp_path_factory):
+    from benchmark.testing import make_tiny_dataset, register_test_methods, unregister_test_methods
+
+    register_test_methods()
+    yield make_tiny_dataset(tmp_path_factory.mktemp("gauge-bench"), n_scenes=1, seed=7)
+    unregister_test_methods()
+
+
+def test_harness_scores_an_own_frame_method_after_gauge_alignment(bench_data, tmp_path):
+    """bench: PSNR > 40 dB gauge-aligned; with --gauge none the masks miss each other, all-valid scores badly."""
+    import json
+
+    from benchmark.harness import run_benchmark
+    from leaderboard.results import load_runs
+    from leaderboard.tables import build_tables
+
+    r = run_benchmark("test-ownframe", bench_data, out_dir=tmp_path, metrics=["psnr"])
+    rec = json.loads((r.method_dir / "tiny0000.json").read_text())
+    g = rec["gauge"]
+    truth = np.array(rec["extra"]["R0_rotvec_deg"])
+    assert g["mode"] == "trajectory" and np.allclose(g["R0_axis_angle_deg"], truth, atol=1e-4)
+    assert g["residual_rmse_deg"] < 1e-6 and g["n_poses"] > 100
+    aligned = rec["metrics"]["psnr"]
+    assert aligned > 40.0, aligned
+    assert r.summary["gauge"] == "trajectory" and r.summary["per_scene"]["tiny0000"]["gauge"]["mode"] == "trajectory"
+
+    none = run_benchmark("test-ownframe", bench_data, out_dir=tmp_path, metrics=["psnr"], gauge="none")
+    assert none.method_dir.name == "test-ownframe@gauge-none" and none.summary["run_key"] != r.summary["run_key"]
+    rec_none = json.loads((none.method_dir / "tiny0000.json").read_text())
+    assert rec_none["metrics"]["psnr"] is None and "do not overlap" in rec_none["metric_errors"]["psnr"]
+    assert rec_none["gauge"] == {"mode": "none", "reason": "--gauge none"}
+    all_valid = run_benchmark("test-ownframe", bench_data, out_dir=tmp_path, metrics=["psnr"], gauge="none",
+                              method_args={"mask": False}, label="allvalid-none")
+    unaligned = json.loads((all_valid.method_dir / "tiny0000.json").read_text())["metrics"]["psnr"]
+    print(f"harness gauge: R0 {g['R0_angle_deg']:.2f} deg, PSNR aligned {aligned:.2f} dB, "
+          f"--gauge none: masks do not overlap; all-valid mask unaligned {unaligned:.2f} dB")
+    assert unaligned < 20.0
+
+    notes = " ".join(n for t in build_tables(load_runs([tmp_path])) for n in t.notes)
+    assert "gauge-aligned: test-ownframe" in notes and "not gauge-aligned (--gauge none)" in notes
+
+
+def test_bench_cli_has_gauge_and_refuses_unknown(bench_data, tmp_path, capsys):
+    from benchmark.config import BenchConfig
+    from panoscan.cli import main
+
+    assert BenchConfig(method="gray", data=bench_data).gauge == "trajectory"
+    with pytest.raises(PanoScanError, match="gauge"):
+        BenchConfig(method="gray", data=bench_data, gauge="sky")
+    with pytest.raises(SystemExit):
+        main(["bench", "--method", "gray", "--data", str(bench_data), "--gauge", "sky"])
+    assert "--gauge" in capsys.readouterr().err
