@@ -10,6 +10,7 @@ Recorded extras: the tracker's statistics (frames, failed frames, keyframes, map
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from baselines.es_icp.config import EsIcpConfig
 from benchmark.api import Method, Reconstruction, Scene
@@ -58,6 +59,17 @@ class EsIcpAccumulate(Method):
     uses_gt_poses = False
     Config = EsIcpAccumulateConfig
     version = "1"
+
+    @staticmethod
+    def estimate_trajectory(events: Any, camera: Any, config: Any = None) -> tuple[Any, Any]:
+        """The trajectory-only front-end ``(t_us, q)`` (:func:`baselines.es_icp.estimate`).
+
+        ``panoscan capture --poses es-icp`` reaches it through the registry (``methods`` entry
+        ``es-icp-accumulate``), so the pipeline never imports baselines.
+        """
+        from baselines.es_icp.frontend import estimate
+
+        return estimate(events, camera, config)
 
     def reconstruct(self, scene: Scene) -> Reconstruction:
         """Track, then accumulate and normalise the scene's events along the estimate."""
