@@ -42,7 +42,7 @@ from panoscan.geometry.rotations import (
 )
 
 __all__ = ["TRAJECTORY_FORMATS", "CAMERA_AXES", "ANCHORS", "PoseFile", "detect_trajectory_format",
-           "read_trajectory_file", "resample_poses", "write_tum"]
+           "read_trajectory_file", "resample_poses", "write_tum", "trajectory_from_file"]
 
 #: Formats :func:`read_trajectory_file` reads.
 TRAJECTORY_FORMATS: tuple[str, ...] = ("tum", "ecd", "rpg", "hdf5")
@@ -315,3 +315,29 @@ def write_tum(path: str | os.PathLike[str], t_us: np.ndarray, q: np.ndarray,
             fh.write(f"{t[k] // 1_000_000}.{t[k] % 1_000_000:06d} {pos[k, 0]:.9g} {pos[k, 1]:.9g} {pos[k, 2]:.9g} "
                      f"{x:.12f} {y:.12f} {z:.12f} {w:.12f}\n")
     return p
+
+
+def trajectory_from_file(path: str | os.PathLike[str], *, rate_hz: float = 1000.0, time_scale: float = 1.0,
+                         format: str = "auto", camera_axes: str = "opencv", anchor: str = "file",
+                         max_translation_m: float = MAX_TRANSLATION_M) -> Any:
+    """A :class:`panoscan.trajectories.Trajectory` re-playing a recorded file (``generate --scan file:PATH``).
+
+    The file's poses (:func:`read_trajectory_file`) slerped onto a ``rate_hz`` grid from t = 0, ``time_scale``
+    times slower (2 = half speed); its world-frame angular velocity by finite differences.
+
+    Raises:
+        PanoScanError: see :func:`read_trajectory_file` and :func:`resample_poses`.
+    """
+    import hashlib
+
+    from panoscan.trajectories import Trajectory
+
+    pf = read_trajectory_file(path, format=format, camera_axes=camera_axes, anchor=anchor,
+                              max_translation_m=float(max_translation_m))
+    t, q, w = resample_poses(pf.t_us, pf.q, rate_hz=float(rate_hz), time_scale=float(time_scale))
+    sha = hashlib.sha256(pf.path.read_bytes()).hexdigest()
+    params = {"preset": "file", "path": str(pf.path.resolve()), "sha256": sha, "format": pf.format,
+              "convention": pf.convention, "poses": int(len(pf.t_us)), "time_scale": float(time_scale),
+              "rate_hz": float(rate_hz), "camera_axes": camera_axes, "anchor": anchor,
+              "translation_m": pf.translation_m, "t0_us": int(pf.t_us[0])}
+    return Trajectory(t_us=t, q=q, omega=w, preset="file", params=params)

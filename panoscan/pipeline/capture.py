@@ -37,7 +37,9 @@ MANIFEST_KIND = "panoscan-capture"
 #: Manifest schema of capture datasets.
 MANIFEST_SCHEMA_VERSION = 1
 #: ``trajectory_source.kind`` values written by :func:`capture_scene`.
-TRAJECTORY_KINDS: tuple[str, ...] = ("imu_constant_angular_velocity", "imu_gyro_integrated")
+TRAJECTORY_KINDS: tuple[str, ...] = ("imu_constant_angular_velocity", "imu_gyro_integrated", "file", "es-icp")
+#: Pose estimators ``poses`` may name: the registry's method whose class offers ``estimate_trajectory``.
+POSE_ESTIMATORS: dict[str, str] = {"es-icp": "es-icp-accumulate"}
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _EVENT_NAMES = ("events.txt", "events.h5", "events.hdf5", "events.npy")
 
@@ -56,6 +58,13 @@ class CaptureConfig:
             the sensor's angular resolution at the principal point (pi fx, to a multiple of 64).
         trajectory_is_gt: declare the trajectory ground truth (e.g. from a gimbal or motion capture); an
             IMU-integrated one is an estimate and stays ``ground_truth = false`` by default.
+        format: the event file's format (``auto`` or one of ``event_formats.EVENT_FORMATS``).
+        order: events out of time order: ``sort`` (stable, within ``reorder_window_us``, reported) or
+            ``refuse``.
+        reorder_window_us: how late an event may arrive and still be sorted into place (memory holds one
+            window of events).
+        max_translation_m: a ``trajectory`` file whose camera centre moves more than this is refused.
+        poses: estimate the trajectory from the events (``es-icp``), or None.
     """
 
     split: str = "test"
@@ -64,9 +73,26 @@ class CaptureConfig:
     nominal_hfov_deg: float = 60.0
     pano_height: int | None = None
     trajectory_is_gt: bool = False
+    format: str = "auto"
+    order: str = "sort"
+    reorder_window_us: int = 100_000
+    max_translation_m: float = 0.05
+    poses: str | None = None
 
     def __post_init__(self) -> None:
+        from panoscan.pipeline.event_formats import EVENT_FORMATS, ORDER_POLICIES
         from panoscan.pipeline.readers import _check_t_unit
+
+        if self.format != "auto" and self.format not in EVENT_FORMATS:
+            raise unknown_name("event format (--format)", self.format, ["auto", *EVENT_FORMATS])
+        if self.order not in ORDER_POLICIES:
+            raise unknown_name("order policy (--unsorted)", self.order, list(ORDER_POLICIES))
+        if int(self.reorder_window_us) < 0:
+            raise PanoScanError(f"reorder_window_us must be >= 0, got {self.reorder_window_us}")
+        if not self.max_translation_m >= 0:
+            raise PanoScanError(f"max_translation_m must be >= 0, got {self.max_translation_m}")
+        if self.poses is not None and self.poses not in POSE_ESTIMATORS:
+            raise unknown_name("pose estimator (--poses)", self.poses, list(POSE_ESTIMATORS))
 
         if self.split not in SPLITS:
             raise unknown_name("split", self.split, list(SPLITS))
@@ -170,8 +196,8 @@ def default_pano_shape(camera: Any, pano_height: int | None = None) -> tuple[int
 def _resolve_camera(rec: Any, *, calib: Path | None, calib_sha: str | None, sensor: str | None,
                     size: tuple[int, int] | None, config: CaptureConfig, where: str) -> tuple[Any, str, str]:
     """(camera, sensor name, calibration_source); ``calib_sha`` is the calibration file's sha256."""
+    from panoscan.calibration_files import detect_calibration_format, read_calibration_file
     from panoscan.geometry import Camera
-    from panoscan.pipeline.readers import read_calibration
 
     if sensor is not None and size is not None:
         raise PanoScanError("give the sensor as --sensor NAME or --size WxH, not both")
@@ -182,6 +208,9 @@ def _resolve_camera(rec: Any, *, calib: Path | None, calib_sha: str | None, sens
         wh = (int(size[0]), int(size[1]))
     elif rec.size is not None:
         wh = tuple(rec.size)
+    elif calib is not None and detect_calibration_format(calib) != "ecd":
+        cam = read_calibration_file(calib)  # a YAML / JSON calibration states the sensor size
+        wh = (cam.width, cam.height)
     else:
         raise PanoScanError(f"{where}: the sensor size is not in the file; pass --sensor NAME "
                             f"({', '.join(Camera.presets())}) or --size WIDTHxHEIGHT")
@@ -189,7 +218,7 @@ def _resolve_camera(rec: Any, *, calib: Path | None, calib_sha: str | None, sens
         raise PanoScanError(f"{where}: the file says the sensor is {rec.size[0]} x {rec.size[1]}, but "
                             f"{'--sensor ' + sensor if sensor else '--size'} gives {wh[0]} x {wh[1]}")
     if calib is not None:
-        camera = read_calibration(calib, wh[0], wh[1])
+        camera = read_calibration_file(calib, width=wh[0], height=wh[1])
         source = f"file {calib} (sha256 {calib_sha})"
     elif preset is not None:
         camera, source = preset, f"preset {sensor}"
@@ -318,19 +347,30 @@ def capture_attrs(*, scene_id: str, split: str, sensor: str, calibration_source:
 def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
                   calib: str | os.PathLike[str] | None = None, sensor: str | None = None,
                   size: tuple[int, int] | None = None, angular_velocity: str | os.PathLike[str] | None = None,
-                  scene_id: str | None = None, config: CaptureConfig | None = None, command: str | None = None,
+                  trajectory: str | os.PathLike[str] | None = None, scene_id: str | None = None,
+                  config: CaptureConfig | None = None, command: str | None = None,
                   force: bool = False) -> CaptureResult:
     """Import one real recording as ``out_dir/scenes/<scene_id>.h5`` and record it in the dataset.
 
+    The events stream from the file into the scene file in chunks (memory bounded by the chunk and the
+    reorder window, whatever the recording's size), so any format of :mod:`panoscan.pipeline.event_formats`
+    imports; the scene file is written under a temporary name and renamed when complete, and the manifest
+    is only changed after that, so a failure leaves the dataset as it was.
+
     Args:
-        events: an event file (:func:`panoscan.pipeline.readers.read_events`), or a folder holding ``events.txt``
-            (and maybe ``calib.txt`` and ``motion.txt``, used unless ``calib`` / ``angular_velocity``).
+        events: an event file (:func:`panoscan.pipeline.event_formats.open_event_file`), or a folder holding
+            ``events.txt`` (and maybe ``calib.txt`` and ``motion.txt``, used unless ``calib`` /
+            ``angular_velocity``).
         out_dir: the capture dataset folder (created when missing).
-        calib: a calibration file (:func:`panoscan.pipeline.readers.read_calibration`).
+        calib: a calibration file (:func:`panoscan.calibration_files.read_calibration_file`: ECD calib.txt,
+            ROS camera_info YAML, Kalibr camchain, Camera JSON).
         sensor: a camera preset (its size, and its calibration unless ``calib``).
         size: (width, height) of the sensor (without ``sensor``; then a nominal pinhole unless ``calib``).
         angular_velocity: a file :func:`panoscan.pipeline.readers.read_angular_velocity` reads; gives the
             rotation-only trajectory.
+        trajectory: a trajectory file (:func:`panoscan.trajectory_files.read_trajectory_file`: TUM, ECD
+            groundtruth.txt, rpg ``sec nsec ...``, HDF5 ``/trajectory``) in the events' original time base;
+            stored resampled at ``trajectory_rate_hz``.
         scene_id: the scene's id (default: see :func:`default_scene_id`).
         config: import options.
         command: the command line, recorded in the file and the manifest.
@@ -341,56 +381,43 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
             without ``force``. Nothing already in the dataset is changed then.
     """
     from panoscan.format import SceneWriter, file_sha256
-    from panoscan.pipeline.readers import integrate_angular_velocity, read_angular_velocity, read_events
+    from panoscan.pipeline.event_formats import StreamStats, normalise_events, open_event_file
     from panoscan.provenance import provenance
 
     config = config or CaptureConfig()
     out = Path(out_dir)
     inputs = resolve_inputs(events, calib, angular_velocity)
+    given = [k for k, v in (("--angular-velocity", inputs.angular_velocity), ("--trajectory", trajectory),
+                            ("--poses", config.poses)) if v is not None]
+    if len(given) > 1:
+        raise PanoScanError(f"give one trajectory source, got {' and '.join(given)}")
+    if trajectory is not None and not Path(trajectory).is_file():
+        raise PanoScanError(f"{trajectory}: no such trajectory file")
     sid = scene_id if scene_id is not None else default_scene_id(inputs)
     if not _SAFE_ID.match(sid):
         raise PanoScanError(f"scene id {sid!r}: use letters, digits, '.', '_' and '-' (starting with a letter or "
                             "digit)")
     load_capture_manifest(out)  # refuse a generated dataset before reading anything
     where = str(inputs.events)
-    rec = read_events(inputs.events, t_unit=config.t_unit)
+    src = open_event_file(inputs.events, format=config.format, t_unit=config.t_unit)
     calib_sha = file_sha256(inputs.calib) if inputs.calib is not None else None
-    camera, sensor_name, cal_source = _resolve_camera(rec, calib=inputs.calib, calib_sha=calib_sha, sensor=sensor,
+    camera, sensor_name, cal_source = _resolve_camera(src, calib=inputs.calib, calib_sha=calib_sha, sensor=sensor,
                                                       size=size, config=config, where=where)
-    _check_bounds(rec.events, camera.width, camera.height, where)
+    estimator = _pose_estimator(config.poses) if config.poses is not None else None
+    pose_file = None
+    if trajectory is not None:
+        from panoscan.trajectory_files import read_trajectory_file
+
+        pose_file = read_trajectory_file(trajectory, max_translation_m=config.max_translation_m)
     notes: list[str] = [f"picked {k} {v}" for k, v in inputs.found.items() if k != "events"]
-    if rec.resorted:
-        notes.append(f"{rec.resorted} event(s) were out of time order in the file (stable-sorted)")
-    traj = None
-    traj_source = None
-    if inputs.angular_velocity is not None:
-        av = read_angular_velocity(inputs.angular_velocity, t_unit=config.t_unit, t_offset_us=rec.t_offset_us)
-        traj = integrate_angular_velocity(av, rec.duration_us, rate_hz=config.trajectory_rate_hz)
-        kind = TRAJECTORY_KINDS[0] if av.kind == "constant" else TRAJECTORY_KINDS[1]
-        traj_source = {
-            "kind": kind, "ground_truth": bool(config.trajectory_is_gt), "rotation_only": True,
-            "path": str(inputs.angular_velocity.resolve()), "sha256": file_sha256(inputs.angular_velocity),
-            "frame": "camera", "integration": "R(0) = I, R(t + dt) = R(t) exp(omega dt) (body frame)",
-            "note": ("declared ground truth by the user" if config.trajectory_is_gt else
-                     "an IMU-derived estimate (gyro bias, IMU-camera misalignment and time offset uncorrected), "
-                     "not ground truth"),
-        }
-        if av.kind == "constant":
-            traj_source["angular_velocity_rad_s"] = [float(v) for v in av.omega[0]]
     pano = default_pano_shape(camera, config.pano_height)
     source = {"kind": "real", "id": inputs.events.resolve().parent.name if inputs.events.stem == "events"
               else inputs.events.name, "path": str(inputs.events.resolve()), "sha256": file_sha256(inputs.events),
-              "format": rec.format, "layout": rec.layout, "t_unit": rec.t_unit,
-              "polarity_encoding": rec.polarity_encoding}
+              "format": src.format, "layout": src.layout, "t_unit": src.t_unit,
+              "polarity_encoding": src.polarity_encoding, "decoder": src.decoder}
     if inputs.calib is not None:
         source["calibration"] = {"path": str(inputs.calib.resolve()), "sha256": calib_sha}
-    attrs = capture_attrs(scene_id=sid, split=config.split, sensor=sensor_name, calibration_source=cal_source,
-                          source=source, pano_shape=pano, t_offset_us=rec.t_offset_us, command=command,
-                          trajectory_source=traj_source,
-                          extra={"events_resorted": rec.resorted, "config": {
-                              "t_unit": config.t_unit, "trajectory_rate_hz": config.trajectory_rate_hz,
-                              "pano_height": config.pano_height}})
-    ev = rec.events
+    st = StreamStats()
     with _locked(out):
         manifest = load_capture_manifest(out)
         scenes_dir = out / "scenes"
@@ -400,29 +427,49 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
         if path.exists() and not force:
             raise PanoScanError(f"{path}: exists; give another --id, or --force to replace it")
         scenes_dir.mkdir(parents=True, exist_ok=True)
+        kept: list[np.ndarray] = []
         with SceneWriter(path, width=camera.width, height=camera.height) as w:
-            for i in range(0, len(ev), 1 << 20):
-                w.write_events(ev[i:i + (1 << 20)])
+            for ev in normalise_events(src, size=(camera.width, camera.height), order=config.order,
+                                       reorder_window_us=config.reorder_window_us, stats=st):
+                w.write_events(ev)
+                if estimator is not None:
+                    kept.append(ev)
             w.write_calibration(camera)
+            traj, traj_source = _trajectory(inputs, pose_file, estimator, kept, camera, st, config, notes)
+            kept.clear()
             if traj is not None:
                 w.write_trajectory(*traj)
+            if st.resorted:
+                notes.append(f"{st.resorted} event(s) were out of time order in the file (stable-sorted; the "
+                             f"latest arrived {st.max_lateness_us} us late)")
+            skipped = src.header.get("skipped_before_time_base")
+            if skipped:
+                notes.append(f"{skipped} event(s) before the file's first time word were skipped (no time base)")
+            attrs = capture_attrs(scene_id=sid, split=config.split, sensor=sensor_name,
+                                  calibration_source=cal_source, source=source, pano_shape=pano,
+                                  t_offset_us=int(st.t_offset_us or 0), command=command,
+                                  trajectory_source=traj_source,
+                                  extra={"events_resorted": st.resorted, "config": {
+                                      "t_unit": config.t_unit, "format": config.format, "order": config.order,
+                                      "reorder_window_us": config.reorder_window_us,
+                                      "trajectory_rate_hz": config.trajectory_rate_hz,
+                                      "pano_height": config.pano_height}})
             w.set_attrs(**attrs)
         prov = provenance()
         if manifest is None:
             manifest = {"schema_version": MANIFEST_SCHEMA_VERSION, "kind": MANIFEST_KIND, "name": out.resolve().name,
                         "created": prov["created"], "counts": {}, "provenance": prov, "runs": [], "scenes": {}}
-        n = len(ev)
-        n_pos = int(np.count_nonzero(ev["p"] > 0))
-        dur = rec.duration_us
+        n = st.events
+        dur = st.t_last_us
         record = {
             "scene_id": sid, "split": config.split, "status": "complete", "file": f"scenes/{path.name}",
             "sha256": file_sha256(path), "bytes": path.stat().st_size, "events": n,
-            "positive_fraction": n_pos / n if n else 0.0, "duration_us": dur,
+            "positive_fraction": st.positive / n if n else 0.0, "duration_us": dur,
             "event_rate_hz": n / (dur * 1e-6) if dur else 0.0, "sensor": sensor_name,
             "size": [camera.width, camera.height], "calibration": cal_source, "pano_shape": list(pano),
             "trajectory": traj_source["kind"] if traj_source else None,
             "trajectory_ground_truth": bool(traj_source and traj_source["ground_truth"]),
-            "source": {"path": source["path"], "sha256": source["sha256"], "format": rec.format},
+            "source": {"path": source["path"], "sha256": source["sha256"], "format": src.format},
             "added": prov["created"],
         }
         manifest["scenes"].pop(sid, None)
@@ -431,3 +478,75 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
         manifest["runs"].append({"command": command or "", "scene_id": sid, "started": prov["created"]})
         man_path = _save_dataset(out, manifest)
     return CaptureResult(path=path, record=record, attrs=attrs, manifest_path=man_path, notes=tuple(notes))
+
+
+def _pose_estimator(name: str) -> Any:
+    """The ``estimate_trajectory(events, camera, config)`` of the registry method behind ``name``.
+
+    Reached through :mod:`panoscan.registry` (the pipeline never imports baselines).
+    """
+    from panoscan import registry
+
+    cls = registry.get("methods", POSE_ESTIMATORS[name])
+    fn = getattr(cls, "estimate_trajectory", None)
+    if fn is None:
+        raise PanoScanError(f"--poses {name}: the registry's method {POSE_ESTIMATORS[name]!r} ({cls.__module__}) "
+                            "has no estimate_trajectory front-end")
+    return fn
+
+
+def _trajectory(inputs: CaptureInputs, pose_file: Any, estimator: Any, kept: list[np.ndarray], camera: Any,
+                st: Any, config: CaptureConfig, notes: list[str]) -> tuple[Any, dict[str, Any] | None]:
+    """(t_us, q) or None, and the ``trajectory_source`` record, from whichever source was given."""
+    from panoscan.format import file_sha256
+    from panoscan.pipeline.readers import integrate_angular_velocity, read_angular_velocity
+
+    dur = st.t_last_us
+    gt = bool(config.trajectory_is_gt)
+    if inputs.angular_velocity is not None:
+        av = read_angular_velocity(inputs.angular_velocity, t_unit=config.t_unit, t_offset_us=int(st.t_offset_us))
+        traj = integrate_angular_velocity(av, dur, rate_hz=config.trajectory_rate_hz)
+        kind = TRAJECTORY_KINDS[0] if av.kind == "constant" else TRAJECTORY_KINDS[1]
+        ts = {
+            "kind": kind, "ground_truth": gt, "rotation_only": True,
+            "path": str(inputs.angular_velocity.resolve()), "sha256": file_sha256(inputs.angular_velocity),
+            "frame": "camera", "integration": "R(0) = I, R(t + dt) = R(t) exp(omega dt) (body frame)",
+            "note": ("declared ground truth by the user" if gt else
+                     "an IMU-derived estimate (gyro bias, IMU-camera misalignment and time offset uncorrected), "
+                     "not ground truth"),
+        }
+        if av.kind == "constant":
+            ts["angular_velocity_rad_s"] = [float(v) for v in av.omega[0]]
+        return traj, ts
+    if pose_file is not None:
+        from panoscan.geometry import interpolate_quats
+
+        step = max(1, int(1e6 // config.trajectory_rate_hz))
+        grid = np.arange(-(-max(dur, 1) // step) + 1, dtype=np.int64) * step
+        t_rel = pose_file.t_us - int(st.t_offset_us)
+        if t_rel[0] > 0 or t_rel[-1] < dur:
+            notes.append(f"the trajectory file covers {t_rel[0] * 1e-6:.6f}..{t_rel[-1] * 1e-6:.6f} s of the events' "
+                         f"0..{dur * 1e-6:.6f} s: held constant outside")
+        q = interpolate_quats(t_rel, pose_file.q, grid)
+        ts = {"kind": "file", "ground_truth": gt, "rotation_only": True, "path": str(pose_file.path.resolve()),
+              "sha256": file_sha256(pose_file.path), "format": pose_file.format, "convention": pose_file.convention,
+              "translation_m": pose_file.translation_m, "max_translation_m": config.max_translation_m,
+              "resampled": f"slerp at {config.trajectory_rate_hz:g} Hz",
+              "note": "declared ground truth by the user" if gt else "a recorded trajectory, not declared ground truth"}
+        return (grid, q), ts
+    if estimator is not None:
+        ev = np.concatenate(kept) if kept else np.zeros(0)
+        t, q = estimator(ev, camera, None)
+        if len(t) >= 2:  # ES-ICP poses come at the event-frame rate: slerp onto the file's >= 1 kHz grid
+            from panoscan.trajectory_files import resample_poses
+
+            t, q, _ = resample_poses(np.asarray(t, dtype=np.int64), q, rate_hz=config.trajectory_rate_hz,
+                                     start_at_zero=False)
+        t = np.asarray(t, dtype=np.int64)
+        ts = {"kind": "es-icp", "ground_truth": False, "rotation_only": True,
+              "estimator": f"registry methods:{POSE_ESTIMATORS[config.poses]}.estimate_trajectory (default config)",
+              "note": "ES-ICP's own estimate (first pose = identity, its own world frame): not ground truth"}
+        if config.trajectory_is_gt:
+            notes.append("--trajectory-is-gt ignored: an ES-ICP estimate is never ground truth")
+        return (t, np.asarray(q, dtype=np.float64)), ts
+    return None, None
