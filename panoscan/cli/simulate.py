@@ -45,7 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     times.add_argument("--fps", type=float, help="frame rate of the input (frame k at k / fps seconds)")
     times.add_argument("--timestamps", metavar="FILE",
                        help="frame times in microseconds: a text file (one per line) or an .npy array")
-    p.add_argument("--sensor", metavar="NAME", help="resize the frames to this camera preset's size")
+    p.add_argument("--sensor", metavar="NAME", help="resize the frames to this camera preset's size (or file:CALIB, a "
+                   "ROS / Kalibr YAML or Camera JSON that states its size)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
     p.add_argument("--chunk", type=int, default=64, help="frames per simulator call (default 64)")
     p.add_argument("--force", action="store_true", help="replace an existing OUT")

@@ -225,11 +225,21 @@ def _frame_times(src: Path, timestamps: str | None, fps: float | None, video_fps
     return None, fps
 
 
+def _sensor_camera(sensor: str) -> Camera:
+    """A preset name, or ``file:PATH``: a calibration file stating its size (ROS / Kalibr YAML, Camera JSON)."""
+    if sensor.startswith("file:"):
+        from panoscan.calibration_files import read_calibration_file
+
+        return read_calibration_file(sensor[5:])
+    return Camera.preset(sensor)
+
+
 def _calibration(cam: Camera | None, resized: bool, width: int, height: int, sensor: str | None
                  ) -> tuple[Camera, str]:
     """The camera an events file records and a sentence saying where it comes from."""
     if cam is not None and not resized:
-        return cam, f"preset {sensor} (the frames have its size: taken as rendered through its optics)"
+        what = f"calibration {sensor}" if str(sensor).startswith("file:") else f"preset {sensor}"
+        return cam, f"{what} (the frames have its size: taken as rendered through its optics)"
     if cam is not None:  # resized frames never went through the preset's lens
         return Camera.pinhole(width, height, NOMINAL_HFOV_DEG), (
             f"nominal pinhole, {NOMINAL_HFOV_DEG:g} deg horizontal FoV, at the size of preset "
@@ -273,7 +283,7 @@ def simulate_input(src: Path, out: Path, *, preset: str = "noisy", sim_args: Seq
     config = apply_overrides(SimulatorConfig.preset(preset), list(sim_args))
     frames, n_frames, video_fps = _open_input(src)
     times, fps = _frame_times(src, timestamps, fps, video_fps, n_frames)
-    cam = Camera.preset(sensor) if sensor else None
+    cam = _sensor_camera(sensor) if sensor else None
     size = (cam.width, cam.height) if cam is not None else None
 
     bar = tqdm(total=n_frames, unit="frame", disable=not progress, desc="simulate")
