@@ -24,6 +24,8 @@ BUILTINS: dict[str, dict[str, str]] = {
         "accumulate": "baselines.accumulate:Accumulate",
         "cmax-slam": "baselines.cmax_slam:CMaxSLAM",
         "cmax-slam-smt": "baselines.cmax_slam:CMaxSLAMSMT",
+        "e2pano": "baselines.e2pano:E2Pano",
+        "e2pano-gtpose": "baselines.e2pano:E2PanoGTPose",
         "e2vid-gtpose": "baselines.e2vid:E2VIDGTPose",
         "e2vid-stitch": "baselines.e2vid:E2VIDStitch",
         "emba": "baselines.epba:Emba",

@@ -11,7 +11,7 @@ with more events, so the network's cost is bounded), then:
   the stitcher's own cameras (K, R per view). The trajectory is the kept views' rotations relative to the
   first kept view (first pose = identity) at the views' times; the panorama is in that world frame; the mask
   is the pixels the views cover. A stitcher failure raises :class:`~baselines.e2vid.stitch.StitchError`
-  naming OpenCV's status. Sensors whose short side is below ``feature_min_px`` (default 96 px: the
+  naming OpenCV's status. Sensors whose short side is below ``feature_min_px`` (default 64 px, of the network frames: the
   contract test's 64 x 48 sensor) are registered by dense ECC alignment of consecutive views instead
   (``registration="auto"``): feature matching finds nothing there (even noise-free views of the tiny
   test panorama fail with ERR_NEED_MORE_IMGS). Which registration ran is recorded in ``extra``.
@@ -69,6 +69,7 @@ class E2VIDStitchConfig(E2VIDConfig):
         registration: ``auto`` (the stitcher unless the sensor's short side < ``feature_min_px``),
             ``stitcher`` or ``ecc``.
         feature_min_px: the short side below which ``auto`` registers by ECC.
+        ecc_model: ``translation`` or ``homography`` (ECC registration).
         matcher: ``range`` (sequential neighbours, linear cost) or ``all`` (cv2.Stitcher PANORAMA, all pairs).
         range_width: views each view is matched with, itself included (``range``).
         min_side: the short side the views are upsampled to before feature detection.
@@ -80,7 +81,8 @@ class E2VIDStitchConfig(E2VIDConfig):
     min_views: int = 4
     max_views: int = 40
     registration: str = "auto"
-    feature_min_px: int = 96
+    feature_min_px: int = 64
+    ecc_model: str = "translation"
     matcher: str = "range"
     range_width: int = 4
     min_side: int = 360
@@ -92,6 +94,8 @@ class E2VIDStitchConfig(E2VIDConfig):
         if self.registration not in ("auto", "stitcher", "ecc"):
             raise PanoScanError(f"e2vid-stitch: registration must be auto, stitcher or ecc, got "
                                 f"{self.registration!r}")
+        if self.ecc_model not in ("translation", "homography"):
+            raise PanoScanError(f"e2vid-stitch: ecc_model must be translation or homography, got {self.ecc_model!r}")
         if self.matcher not in ("range", "all"):
             raise PanoScanError(f"e2vid-stitch: matcher must be 'range' or 'all', got {self.matcher!r}")
         if self.features not in ("orb", "sift"):
@@ -139,33 +143,60 @@ def _nearest_rotation(M: np.ndarray) -> np.ndarray:
     return R
 
 
-def ecc_register(views: list[np.ndarray], K: np.ndarray, *, iterations: int = 200) -> np.ndarray:
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector ``a`` to unit vector ``b``."""
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        return np.eye(3)
+    k = v / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * (K @ K)
+
+
+def ecc_register(views: list[np.ndarray], K: np.ndarray, *, model: str = "translation",
+                 iterations: int = 200) -> np.ndarray:
     """Rotations ``[n, 3, 3]`` (camera to the first view's frame) of pinhole views by dense ECC alignment.
 
-    Consecutive views are aligned by ``cv2.findTransformECC`` (homography); for a rotating pinhole camera
-    ``H ~ K R_i^T R_{i-1} K^-1``, so each relative rotation is the nearest rotation to ``K^-1 H K``.
+    Consecutive views are aligned by ``cv2.findTransformECC`` (Gaussian-smoothed, 5 px). With
+    ``model="homography"``, ``H ~ K R_i^T R_{i-1} K^-1`` for a rotating pinhole camera, so each relative
+    rotation is the nearest rotation to ``K^-1 H K``; with ``model="translation"`` (two parameters: the
+    robust choice for small, smooth, few-event frames) the image shift t moves the principal ray to
+    ``K^-1 (c + t)``, and the relative rotation is the smallest one doing that (no roll).
 
     Raises:
         StitchError: ECC did not converge on a pair (status ``ECC_FAIL``).
+        PanoScanError: an unknown model.
     """
     import cv2
 
     from baselines.e2vid.stitch import StitchError, to_bgr8
 
+    if model not in ("translation", "homography"):
+        raise PanoScanError(f"ecc_register: model must be 'translation' or 'homography', got {model!r}")
     Kinv = np.linalg.inv(K)
+    c = np.array([K[0, 2], K[1, 2], 1.0])
+    ray = Kinv @ c
+    ray /= np.linalg.norm(ray)
     Rs = [np.eye(3)]
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(iterations), 1e-6)
+    motion = cv2.MOTION_TRANSLATION if model == "translation" else cv2.MOTION_HOMOGRAPHY
     prev = to_bgr8(views[0])[:, :, 0].astype(np.float32)
     for i in range(1, len(views)):
         cur = to_bgr8(views[i])[:, :, 0].astype(np.float32)
-        Hm = np.eye(3, dtype=np.float32)
+        W = np.eye(2 if model == "translation" else 3, 3, dtype=np.float32)
         try:
-            _, Hm = cv2.findTransformECC(prev, cur, Hm, cv2.MOTION_HOMOGRAPHY, crit, None, 5)
+            _, W = cv2.findTransformECC(prev, cur, W, motion, crit, None, 5)
         except cv2.error as exc:
             raise StitchError("ECC_FAIL", f"views {i - 1} -> {i}: {str(exc).strip().splitlines()[-1]}") from exc
-        M = Kinv @ Hm.astype(np.float64) @ K  # ~ R_i^T R_{i-1}
-        M /= np.cbrt(np.linalg.det(M))
-        Rs.append(Rs[-1] @ _nearest_rotation(M).T)
+        if model == "translation":
+            moved = Kinv @ (c + np.array([W[0, 2], W[1, 2], 0.0]))
+            M = _rotation_between(ray, moved / np.linalg.norm(moved))  # ~ R_i^T R_{i-1}
+        else:
+            M = Kinv @ W.astype(np.float64) @ K
+            M = _nearest_rotation(M / np.cbrt(np.linalg.det(M)))
+        Rs.append(Rs[-1] @ M.T)
         prev = cur
     return np.stack(Rs)
 
@@ -272,7 +303,7 @@ class E2VIDStitch(_E2VIDBase):
                               "focal_px": [float(c.fx) for c in cams]})
             else:
                 kept = np.arange(len(views))
-                R = ecc_register(views, pin.K)
+                R = ecc_register(views, pin.K, model=cfg.ecc_model)
                 cams = [pin] * len(views)
         extra.update({"registration": mode, "views": int(len(idx)), "views_kept": int(len(kept)),
                       "view_frames": [int(i) for i in idx[kept]]})

@@ -91,7 +91,7 @@ def _prepare(images: Sequence[np.ndarray], min_side: int) -> tuple[list[np.ndarr
 
 def register_views(images: Sequence[np.ndarray], *, matcher: str = "range", range_width: int = 4,
                    min_side: int = 360, features: str = "orb", n_features: int = 1500,
-                   conf_thresh: float = 1.0, match_conf: float = 0.3) -> StitchResult:
+                   conf_thresh: float = 1.0, match_conf: float = 0.3, ba_iterations: int = 0) -> StitchResult:
     """Register views with OpenCV's rotation-model stitching pipeline (no compositing).
 
     Args:
@@ -104,6 +104,7 @@ def register_views(images: Sequence[np.ndarray], *, matcher: str = "range", rang
         n_features: features per view (``range`` only).
         conf_thresh: the matching confidence a pair needs to join the panorama (OpenCV's 1.0 default).
         match_conf: the ratio-test confidence of the matcher (``range`` only; OpenCV's 0.3 for ORB).
+        ba_iterations: at most this many bundle-adjustment iterations (``range`` only; 0 = OpenCV's 1000).
 
     Returns:
         The kept views' cameras.
@@ -170,6 +171,8 @@ def register_views(images: Sequence[np.ndarray], *, matcher: str = "range", rang
     t = time.perf_counter()
     adj = cv2.detail_BundleAdjusterRay()
     adj.setConfThresh(float(conf_thresh))
+    if ba_iterations:
+        adj.setTermCriteria((cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(ba_iterations), 1e-6))
     ok, cams = adj.apply(feats, pairwise, cams)
     timings["adjust"] = time.perf_counter() - t
     if not ok:

@@ -256,10 +256,11 @@ def test_ecc_registration_of_smooth_small_views():
     pano = gaussian_filter(rng.random((64, 128)), 3.0, mode="wrap").astype(np.float32)
     cam = Camera.pinhole(64, 48, 60)
     R_gt = quat_to_matrix(axis_angle_quat(np.array([0.0, 1.0, 0.0]), np.deg2rad([0.0, 4.0, 8.0])))
-    R = ecc_register(_views(pano, cam, R_gt), cam.K)
     rel = np.einsum("ji,njk->nik", R_gt[0], R_gt)
-    err = [np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))) for a, b in zip(R, rel)]
-    assert max(err) < 1.0
+    for model in ("translation", "homography"):
+        R = ecc_register(_views(pano, cam, R_gt), cam.K, model=model)
+        err = [np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))) for a, b in zip(R, rel)]
+        assert max(err) < 1.0, model
 
 
 # ------------------------------------------------------------------------------------------ the plugins
