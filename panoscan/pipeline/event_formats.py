@@ -224,12 +224,21 @@ def _open_aedat4(p: Path, fmt: str, t_unit: str) -> EventFile:
     except ImportError:
         raise PanoScanError(f"{p}: AEDAT 4 needs the `aedat` package: pip install 'panoscan[formats]' "
                             "(or pip install aedat)") from None
-    with open(p, "rb") as fh:
-        if not fh.read(len(_AEDAT4_MAGIC)) == _AEDAT4_MAGIC:
+    total = p.stat().st_size
+    with open(p, "rb") as fh:  # magic, then a little-endian int32 header size and the header itself
+        magic = fh.read(len(_AEDAT4_MAGIC) + 2)
+        if not magic.startswith(_AEDAT4_MAGIC):
             raise PanoScanError(f"{p}: byte 0: not AEDAT 4.0 (the file must start with {_AEDAT4_MAGIC.decode()!r})")
+        raw = fh.read(4)
+    hdr_len = int.from_bytes(raw, "little") if len(raw) == 4 else -1
+    if hdr_len <= 0 or len(magic) + 4 + hdr_len > total:
+        raise PanoScanError(f"{p}: byte {len(magic)}: truncated AEDAT 4 header (header size "
+                            f"{hdr_len if hdr_len >= 0 else 'missing'}, file {total} bytes)")
     try:
         streams = aedat.Decoder(str(p)).id_to_stream()
-    except Exception as exc:  # noqa: BLE001 - the Rust decoder raises plain exceptions
+    except BaseException as exc:  # noqa: BLE001 - the Rust decoder raises plain exceptions or pyo3 panics
+        if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+            raise
         raise PanoScanError(f"{p}: not a readable AEDAT 4 file ({_one_line(exc)})") from None
     ev_ids = sorted(i for i, s in streams.items() if s.get("type") == "events")
     if not ev_ids:
@@ -261,9 +270,9 @@ def _open_aedat4(p: Path, fmt: str, t_unit: str) -> EventFile:
                     yield cat[:chunk_events]
                     done += chunk_events
                     buf, have = [cat[chunk_events:]], have - chunk_events
-        except PanoScanError:
+        except (PanoScanError, KeyboardInterrupt, SystemExit, GeneratorExit):
             raise
-        except Exception as exc:  # noqa: BLE001
+        except BaseException as exc:  # noqa: BLE001 - plain exceptions or pyo3 panics from the Rust decoder
             raise PanoScanError(f"{p}: AEDAT 4 decoding failed after event {done + have} "
                                 f"({_one_line(exc)}): truncated or corrupt") from None
         if have:

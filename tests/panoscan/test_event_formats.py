@@ -166,7 +166,7 @@ def test_wrong_magic(tmp_path):
         open_event_file(f)
     g = tmp_path / "x.aedat4"
     g.write_bytes(b"#!AER-DAT4.0\r\n" + b"\0" * 7)
-    with pytest.raises(PanoScanError, match="x.aedat4"):
+    with pytest.raises(PanoScanError, match="x.aedat4: byte 14: truncated AEDAT 4 header"):
         read_event_file(g)
     h = tmp_path / "y.raw"
     h.write_bytes(b"% evt 3.0\n")
@@ -286,3 +286,33 @@ def test_ncaltech_sample_against_a_plain_decode():
 def test_plain_hdf5_sample_streams():
     ev, src, _ = read_event_file(SHARED / "event.hdf5", size=(240, 180))
     assert src.format == "hdf5" and len(ev) == 17
+
+
+@needs_shared
+def test_truncated_aedat4_names_the_event(tmp_path):
+    pytest.importorskip("aedat")
+    data = (SHARED / "sample.aedat4").read_bytes()
+    f = tmp_path / "cut.aedat4"
+    f.write_bytes(data[: len(data) // 2])
+    with pytest.raises(PanoScanError, match=r"cut.aedat4: AEDAT 4 decoding failed after event \d+ .*truncated"):
+        read_event_file(f)
+    g = tmp_path / "hdr.aedat4"
+    g.write_bytes(data[:20])
+    with pytest.raises(PanoScanError, match=r"hdr.aedat4: byte 14: truncated AEDAT 4 header"):
+        open_event_file(g)
+
+
+def test_capture_of_a_bad_file_leaves_the_dataset_as_it_was(tmp_path):
+    from panoscan.pipeline.capture import capture_scene
+
+    good = _write_raw(tmp_path / "good.raw", b"% evt 2.0\n% geometry 16x12\n", _evt2_words(EV2))
+    res = capture_scene(good, tmp_path / "ds")
+    assert res.record["events"] == 4 and res.attrs["source"]["format"] == "evt2"
+    before = {p.name: p.read_bytes() for p in (tmp_path / "ds").rglob("*") if p.is_file()}
+    words = _evt2_words(EV2)
+    words[-1] = (1 << 28) | (20 << 11) | 3  # x = 20 outside the 16-wide sensor, in the last event
+    bad = _write_raw(tmp_path / "bad.raw", b"% evt 2.0\n% geometry 16x12\n", words)
+    with pytest.raises(PanoScanError, match=r"bad.raw: event 3: x = 20 outside the sensor"):
+        capture_scene(bad, tmp_path / "ds")
+    after = {p.name: p.read_bytes() for p in (tmp_path / "ds").rglob("*") if p.is_file()}
+    assert after == before  # no partial scene, manifest unchanged
