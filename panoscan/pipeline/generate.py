@@ -202,7 +202,18 @@ def scene_seeds(seed: int, index: int) -> dict[str, Any]:
 
 
 def draw_scan(cfg: GenerateConfig, rng: np.random.Generator) -> Any:
-    """The scan ``cfg`` draws from ``rng`` (a scene's is ``scene_seeds(seed, index)["scan"]``)."""
+    """The scan ``cfg`` draws from ``rng`` (a scene's is ``scene_seeds(seed, index)["scan"]``).
+
+    ``file:PATH`` re-plays a recorded trajectory (:func:`panoscan.trajectory_files.trajectory_from_file`;
+    scan overrides ``time_scale``, ``anchor``, ``camera_axes``, ``format``, ``max_translation_m``).
+    """
+    if cfg.scan.startswith("file:"):  # a preset's own scan overrides (e.g. duration_s) describe drawn scans
+        from panoscan.trajectories import SCAN_PRESETS, scan_config
+        from panoscan.trajectory_files import trajectory_from_file
+
+        drawn = {f.name for p in SCAN_PRESETS for f in dataclasses.fields(scan_config(p))}
+        args = {k: v for k, v in dict(cfg.scan_overrides).items() if k not in drawn}
+        return trajectory_from_file(cfg.scan[5:], rate_hz=cfg.trajectory_rate_hz, **args)
     from panoscan.trajectories import sample_scan
 
     return sample_scan(cfg.scan, rng, rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
@@ -216,7 +227,15 @@ def scene_split(cfg: GenerateConfig, index: int) -> str:
 
 
 def resolve_sensor(spec: str) -> Any:
-    """A :class:`panoscan.geometry.Camera` from a preset name or ``pinhole:WxH:HFOV_DEG``."""
+    """A :class:`panoscan.geometry.Camera` from a preset name, ``pinhole:WxH:HFOV_DEG`` or ``file:PATH``.
+
+    ``file:PATH`` is a calibration file that states its size (ROS camera_info / Kalibr YAML, Camera JSON;
+    :func:`panoscan.calibration_files.read_calibration_file`).
+    """
+    if spec.startswith("file:"):
+        from panoscan.calibration_files import read_calibration_file
+
+        return read_calibration_file(spec[5:])
     from panoscan.geometry import Camera
 
     if spec.startswith("pinhole:"):
