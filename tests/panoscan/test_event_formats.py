@@ -284,8 +284,10 @@ def test_ncaltech_sample_against_a_plain_decode():
 
 @needs_shared
 def test_plain_hdf5_sample_streams():
-    ev, src, _ = read_event_file(SHARED / "event.hdf5", size=(240, 180))
-    assert src.format == "hdf5" and len(ev) == 17
+    ev, src, st = read_event_file(SHARED / "event.hdf5")  # no size in the file, none checked
+    assert src.format == "hdf5" and len(ev) == 17 and st.bounds == (145, 181)
+    with pytest.raises(PanoScanError, match=r"event.hdf5: event 16: y = 181 outside the sensor"):
+        read_event_file(SHARED / "event.hdf5", size=(240, 180))
 
 
 @needs_shared
