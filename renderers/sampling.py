@@ -13,13 +13,7 @@ stays <= ``max_px`` (v2e's and ESIM's rule: the largest flow between frames), an
 How close to the real largest flow: F is the maximum of ``|M r|`` over a grid of points spanning the
 sensor edge to edge, raised by 2 % for what lies between the grid points (the motion of a pixel varies
 smoothly over the sensor). The segments' directions differ (wobble, pitch moves), so F is evaluated for
-each; most grid points are skipped by a bound that cannot change the maximum (:func:`flow_speeds`). The
-planner used to bound every segment by ``G |r|`` (:func:`max_flow_gain`: the worst pixel for the worst
-axis at once, roll included) and split every interval that rounding to whole microseconds pushed a hair
-over budget (about half of them at some speeds): measured on the paper's scans on dvxplorer (three draws
-each), F and the rounding-aware placement plan 8-38 % fewer frames for 360-degree yaw sweeps at 20 deg/s,
-12-24 % for yaw-pitch rows and 11-36 % for handheld scans, each frame still moving no pixel more than
-``max_px``.
+each; most grid points are skipped by a bound that cannot change the maximum (:func:`flow_speeds`).
 """
 
 from __future__ import annotations
@@ -34,8 +28,12 @@ import numpy as np
 
 from panoscan.errors import PanoScanError
 
-__all__ = ["max_flow_gain", "flow_speeds", "plan_render_times", "expected_frame_count", "DEFAULT_MIN_RATE_HZ",
-           "DEFAULT_MAX_RATE_HZ"]
+__all__ = ["max_flow_gain", "flow_speeds", "plan_render_times", "expected_frame_count", "DEFAULT_MAX_PX",
+           "DEFAULT_MIN_RATE_HZ", "DEFAULT_MAX_RATE_HZ"]
+
+#: The largest image motion (pixels) of any sensor pixel between two rendered frames: v2e's rule (its
+#: ``--auto_timestamp_resolution``); ESIM samples at 0.5. The generator's default (``GenerateConfig.max_px``).
+DEFAULT_MAX_PX = 1.0
 
 #: Lowest frame rate even when the camera barely moves: a 10 ms grid keeps the simulator's low-pass and
 #: noise processes (v2e cutoffs of tens to hundreds of Hz) sampled finely enough.
@@ -167,7 +165,7 @@ def _segment_rotvecs(trajectory: Any) -> tuple[np.ndarray, np.ndarray]:
     return t_us, quat_to_rotvec(quat_multiply(quat_conjugate(q[:-1]), q[1:]))
 
 
-def plan_render_times(trajectory: Any, camera: Any, *, max_px: float = 0.5,
+def plan_render_times(trajectory: Any, camera: Any, *, max_px: float = DEFAULT_MAX_PX,
                       min_rate_hz: float = DEFAULT_MIN_RATE_HZ,
                       max_rate_hz: float = DEFAULT_MAX_RATE_HZ) -> np.ndarray:
     """Render times (int64 us) such that no pixel moves more than ``max_px`` between consecutive frames.

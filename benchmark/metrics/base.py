@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
+
+from panoscan.plugins import EmptyConfig, make_config
 
 __all__ = ["Metric", "MetricKind"]
 
@@ -14,6 +16,10 @@ MetricKind = Literal["full_reference", "reference_free", "trajectory"]
 @dataclass(frozen=True)
 class Metric:
     """A registered metric (registry group ``panoscan.metrics`` points at instances of this).
+
+    The plugin protocol (docs/PLUGINS.md) on an instance: ``name``, ``requires``, ``version`` are fields,
+    ``Config`` is :class:`panoscan.plugins.EmptyConfig` (a metric's parameters are fixed by its ``version``)
+    and :meth:`from_config` returns the metric itself.
 
     Attributes:
         name: registry name, also the column name in results.
@@ -37,6 +43,16 @@ class Metric:
     requires: tuple[str, ...] = ()
     unit: str = ""
     version: str = "1"
+    Config: ClassVar[type] = EmptyConfig
+
+    def from_config(self, config: Any = None, /, **overrides: Any) -> Metric:
+        """The metric itself: it takes no configuration (any field given is refused, naming the metric).
+
+        Raises:
+            PanoScanError: a configuration field was given.
+        """
+        make_config(EmptyConfig, config, **overrides)
+        return self
 
     @property
     def __doc__(self) -> str | None:  # type: ignore[override]
