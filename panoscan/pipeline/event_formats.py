@@ -328,13 +328,17 @@ def _open_raw(p: Path, fmt: str, t_unit: str) -> EventFile:
         words_per_read = max(1024, chunk_events // 2)
         out = {k: np.empty(chunk_events + 12, dtype=dt) for k, dt in
                (("x", np.uint16), ("y", np.uint16), ("t", np.int64), ("p", np.int8))}
-        mm = np.memmap(p, dtype=np.uint8, mode="r") if total > n_hdr else np.zeros(0, np.uint8)
-        words = mm[n_hdr:].view(wdtype)
-        nw = words.shape[0]
+        nw = body // word
         i = 0
+        fh = open(p, "rb")  # noqa: SIM115 - read block by block (no memory map: RSS stays one block)
+        fh.seek(n_hdr)
         while i < nw:
             stop = min(nw, i + words_per_read)
-            block = np.ascontiguousarray(words[i:stop])
+            block = np.fromfile(fh, dtype=wdtype, count=stop - i)
+            if block.shape[0] != stop - i:
+                fh.close()
+                raise PanoScanError(f"{p}: byte {n_hdr + (i + block.shape[0]) * word}: the file ended early "
+                                    "(it shrank while being read?)")
             j = 0
             while j < block.shape[0]:
                 n, j_next, bad = kernel(block, j, out["x"], out["y"], out["t"], out["p"], state)
@@ -351,9 +355,9 @@ def _open_raw(p: Path, fmt: str, t_unit: str) -> EventFile:
                         ev[k] = out[k][:n]
                     yield ev
             i = stop
+        fh.close()
         skipped = int(state[K.EVT2_SKIPPED] if fmt == "evt2" else state[K.EVT3_SKIPPED])
         info["skipped_before_time_base"] = skipped
-        del mm
 
     kind = "EVT 2.0 32-bit" if fmt == "evt2" else "EVT 3.0 16-bit"
     return EventFile(p, fmt, f"{kind} words after a {n_hdr}-byte `%` header", size, "us", "bit",
@@ -391,17 +395,16 @@ def _open_ncaltech(p: Path, fmt: str, t_unit: str) -> EventFile:
                (("x", np.uint16), ("y", np.uint16), ("t", np.int64), ("p", np.int8))}
         if total == 0:
             return
-        mm = np.memmap(p, dtype=np.uint8, mode="r")
         step = 5 * chunk_events
-        for b in range(0, total, step):
-            raw = np.ascontiguousarray(mm[b:b + step])
-            n = K.decode_ncaltech(raw, out["x"], out["y"], out["t"], out["p"], state)
-            if n:
-                ev = np.empty(n, dtype=EVENT_DTYPE)
-                for k in ("x", "y", "t", "p"):
-                    ev[k] = out[k][:n]
-                yield ev
-        del mm
+        with open(p, "rb") as fh:
+            for _ in range(0, total, step):
+                raw = np.fromfile(fh, dtype=np.uint8, count=step)
+                n = K.decode_ncaltech(raw, out["x"], out["y"], out["t"], out["p"], state)
+                if n:
+                    ev = np.empty(n, dtype=EVENT_DTYPE)
+                    for k in ("x", "y", "t", "p"):
+                        ev[k] = out[k][:n]
+                    yield ev
 
     return EventFile(p, fmt, "N-MNIST / N-Caltech101 40-bit events (x, y, p|t23)", None, "us", "bit",
                      "panoscan numba N-Caltech", count=None, _chunks=chunks)

@@ -3,7 +3,7 @@
 Writes a synthetic Prophesee EVT 2.0 file of ``--events`` events (default 100 M, ~400 MB; 640 x 480, sorted,
 a TIME_HIGH word every 64 us), then, each in a fresh child process so peak RSS is its own:
 
-- ``read``: the baseline: every byte of the file through a memory map (a checksum), no decoding;
+- ``read``: the baseline: every byte of the file read in 8 MiB blocks and summed, no decoding;
 - ``decode``: :func:`panoscan.pipeline.event_formats.open_event_file` + ``normalise_events`` (decode, check
   bounds and order, shift t), events counted and dropped;
 - ``import``: ``panoscan.pipeline.capture.capture_scene`` into a fresh capture dataset (decode + SceneWriter,
@@ -71,10 +71,13 @@ def child(stage: str, path: str, workdir: str) -> dict:
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     n = 0
     if stage == "read":
-        mm = np.memmap(path, dtype=np.uint8, mode="r")
         s = 0
-        for i in range(0, mm.shape[0], 1 << 26):
-            s += int(mm[i:i + (1 << 26)].sum(dtype=np.uint64))
+        with open(path, "rb") as fh:  # the decoders read blocks the same way (no memory map)
+            while True:
+                block = np.fromfile(fh, dtype=np.uint8, count=1 << 23)
+                if block.size == 0:
+                    break
+                s += int(block.sum(dtype=np.uint64))
         n = -1
     elif stage == "decode":
         from panoscan.pipeline.event_formats import StreamStats, normalise_events, open_event_file
