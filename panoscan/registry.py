@@ -24,6 +24,7 @@ BUILTINS: dict[str, dict[str, str]] = {
         "accumulate": "baselines.accumulate:Accumulate",
         "cmax-slam": "baselines.cmax_slam:CMaxSLAM",
         "cmax-slam-smt": "baselines.cmax_slam:CMaxSLAMSMT",
+        "cnn-small": "baselines.cnn_small:CNNSmall",
         "e2pano": "baselines.e2pano:E2Pano",
         "e2pano-gtpose": "baselines.e2pano:E2PanoGTPose",
         "e2vid-gtpose": "baselines.e2vid:E2VIDGTPose",
