@@ -43,20 +43,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    import benchmark.training.loop as loop
     from benchmark.training import TrainOptions, run_training
 
-    draw = loop.plot_curves
-
-    def safe_plot(history, path):  # a failing plot must not end a run (the CSV log is the record)
-        try:
-            return draw(history, path)
-        except Exception as exc:  # noqa: BLE001
-            print(f"curves.png not drawn: {type(exc).__name__}: {exc}", file=sys.stderr)
-            Path(path).write_bytes(b"")
-            return Path(path)
-
-    loop.plot_curves = safe_plot
     torch.set_num_threads(1)
     run = Path(args.run)
     if args.cache:
