@@ -15,6 +15,7 @@ and scene files are written under a temporary name and renamed when complete (:c
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import re
@@ -387,6 +388,11 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
     config = config or CaptureConfig()
     out = Path(out_dir)
     inputs = resolve_inputs(events, calib, angular_velocity)
+    dropped_av = None
+    if (trajectory is not None or config.poses is not None) and "angular_velocity" in inputs.found:
+        dropped_av = inputs.found["angular_velocity"]  # the folder's motion.txt yields to the source asked for
+        inputs = dataclasses.replace(inputs, angular_velocity=None,
+                                     found={k: v for k, v in inputs.found.items() if k != "angular_velocity"})
     given = [k for k, v in (("--angular-velocity", inputs.angular_velocity), ("--trajectory", trajectory),
                             ("--poses", config.poses)) if v is not None]
     if len(given) > 1:
@@ -410,6 +416,9 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
 
         pose_file = read_trajectory_file(trajectory, max_translation_m=config.max_translation_m)
     notes: list[str] = [f"picked {k} {v}" for k, v in inputs.found.items() if k != "events"]
+    if dropped_av is not None:
+        notes.append(f"not used: {dropped_av} (the trajectory comes from "
+                     f"{'--trajectory' if trajectory is not None else '--poses ' + str(config.poses)})")
     pano = default_pano_shape(camera, config.pano_height)
     source = {"kind": "real", "id": inputs.events.resolve().parent.name if inputs.events.stem == "events"
               else inputs.events.name, "path": str(inputs.events.resolve()), "sha256": file_sha256(inputs.events),

@@ -190,3 +190,36 @@ def test_capture_refuses_moving_trajectory_and_leaves_nothing(tmp_path):
         capture_scene(ev, tmp_path / "ds", size=(128, 128), trajectory=walk)
     assert not (tmp_path / "ds" / "manifest.json").exists()
     assert not list((tmp_path / "ds").glob("scenes/*")) if (tmp_path / "ds").exists() else True
+
+
+@pytest.mark.skipif(not ECD.is_dir(), reason="../shared/data/events/ecd_rotation not present")
+def test_capture_poses_es_icp_through_the_registry(tmp_path):
+    from panoscan.pipeline.capture import CaptureConfig, capture_scene
+
+    res = capture_scene(ECD / "poster_rotation", tmp_path / "ds", sensor="davis240",
+                        config=CaptureConfig(poses="es-icp", trajectory_is_gt=True))
+    src = res.attrs["trajectory_source"]
+    assert src["kind"] == "es-icp" and src["ground_truth"] is False  # never ground truth, even if declared
+    assert any("motion.txt" in n and "not used" in n for n in res.notes)
+    assert res.record["trajectory"] == "es-icp" and res.record["trajectory_ground_truth"] is False
+
+
+def test_generate_replays_a_poses_file(tmp_path):
+    from panoscan.format import Scene
+    from panoscan.pipeline.generate import generate, preset_config
+    from panoscan.trajectories import sample_scan
+
+    tr = sample_scan("yaw-sweep", np.random.default_rng(2), duration_s=0.6, speed_dps=(30, 30), ramp_s=(0.1, 0.1))
+    k = np.arange(0, len(tr.t_us), 10)
+    poses = write_tum(tmp_path / "p.tum", tr.t_us[k] + 7_000_000, tr.q[k])
+    ros = tmp_path / "cam.yaml"
+    ros.write_text("image_width: 64\nimage_height: 48\ncamera_matrix:\n  data: [55.4, 0, 31.5, 0, 55.4, 23.5, 0, 0, 1]\n"
+                   "distortion_model: none\ndistortion_coefficients:\n  data: []\n")
+    cfg = preset_config("tiny", n=1, n_test=1, sensor=f"file:{ros}", scan=f"file:{poses}",
+                        scan_overrides={"time_scale": 2.0})
+    generate(cfg, tmp_path / "ds", progress=False)
+    with Scene(next((tmp_path / "ds" / "scenes").glob("*.h5"))) as s:
+        t, q = s.trajectory
+        assert s.camera.fx == 55.4 and s.attrs["scan"]["preset"] == "file"
+    assert t[-1] == 2 * int(tr.t_us[k][-1]) and np.all(np.diff(t) == 1000)
+    np.testing.assert_allclose(np.degrees(quat_angle(q[::20], tr.quats(t[::20] // 2))), 0, atol=1e-3)
