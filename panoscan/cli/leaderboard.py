@@ -48,8 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Render the leaderboard."""
+    from leaderboard.render import render
     from leaderboard.results import load_runs
-    from leaderboard.tables import render
 
     runs = load_runs(args.results)
     opts = {"scenes": args.scenes, "data_dir": args.data} if args.format == "html" else {}
