@@ -23,6 +23,7 @@ COMMANDS: tuple[str, ...] = (
     "generate",
     "simulate",
     "capture",
+    "train",
     "bench",
     "leaderboard",
     "inspect",
