@@ -230,15 +230,6 @@ def _resolve_camera(rec: Any, *, calib: Path | None, calib_sha: str | None, sens
     return camera, sensor or "custom", source
 
 
-def _check_bounds(ev: np.ndarray, width: int, height: int, where: str) -> None:
-    for name, lim, dim in (("x", width, "width"), ("y", height, "height")):
-        a = ev[name]
-        bad = np.count_nonzero(a >= lim)
-        if bad:
-            raise PanoScanError(f"{where}: {bad} event(s) with {name} >= the sensor {dim} {lim} (largest "
-                                f"{int(a.max())}); give the right --sensor or --size (x < width, y < height)")
-
-
 # ---------------------------------------------------------------------------------------------- dataset
 def load_capture_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
     """The capture dataset's manifest, or None for a folder that is new.

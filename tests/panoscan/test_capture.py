@@ -353,7 +353,7 @@ def test_capture_sensor_errors(tmp_path, rng):
     folder = ecd_folder(tmp_path / "a", rng)
     with pytest.raises(PanoScanError, match="sensor size is not in the file"):
         capture_scene(folder, tmp_path / "ds", calib=None)
-    with pytest.raises(PanoScanError, match=r"event\(s\) with x >= the sensor width 20"):
+    with pytest.raises(PanoScanError, match=r"events.txt: event \d+: x = \d+ outside the sensor \(0 <= x < width 20\)"):
         capture_scene(folder, tmp_path / "ds", size=(20, H))
     hdr = write_text(tmp_path / "h.txt", rng, header=f"{W + 2} {H}")
     with pytest.raises(PanoScanError, match=f"the file says the sensor is {W + 2} x {H}"):
