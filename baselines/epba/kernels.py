@@ -541,3 +541,91 @@ def epba_gn_matvec(x: np.ndarray, nr: int, kvar: np.ndarray, act_flat: np.ndarra
     for m in range(act_flat.shape[0]):
         out[nr + m] = om[act_flat[m]]
     return out
+
+
+@nb.njit(cache=True)
+def _pair_map_row(k: int, e: int, base: np.ndarray, frac: np.ndarray, W: int, ids: np.ndarray, cf: np.ndarray,
+                  cj: np.ndarray) -> int:
+    """The map row of pair (k, e) with duplicate corners merged: ``ids[:n]`` (grid pixels), ``cf[:n]``."""
+    nn = 0
+    for side in range(2):
+        ev = k if side == 0 else e
+        sg = 1.0 if side == 0 else -1.0
+        _corners(base[ev], W, cj)
+        a = frac[ev, 0]
+        bb = frac[ev, 1]
+        for c in range(4):
+            wc = (1 - bb) * (1 - a) if c == 0 else ((1 - bb) * a if c == 1 else (bb * (1 - a) if c == 2 else bb * a))
+            t = -1
+            for s in range(nn):
+                if ids[s] == cj[c]:
+                    t = s
+            if t < 0:
+                t = nn
+                ids[t] = cj[c]
+                cf[t] = 0.0
+                nn += 1
+            cf[t] += sg * wc
+    return nn
+
+
+@nb.njit(cache=True)
+def epba_map_block(pairs: np.ndarray, prev: np.ndarray, wts: np.ndarray, base: np.ndarray, frac: np.ndarray,
+                   W: int, vid: np.ndarray, n: int) -> tuple:
+    """The map block ``H_MM = sum_pairs w c c^T`` in CSR form ``(data, indices, indptr)`` (sorted columns).
+
+    ``c`` is the pair's map row with duplicate corners merged; ``vid`` = variable index of every grid pixel.
+    Rows are bucketed (two passes: count, fill), then each row's duplicates are summed with a marker array
+    and its columns sorted: O(entries), no global sort.
+    """
+    cj = np.empty(4, dtype=np.int64)
+    ids = np.empty(8, dtype=np.int64)
+    cf = np.empty(8)
+    cnt = np.zeros(n + 1, dtype=np.int64)
+    for q in range(pairs.shape[0]):
+        nn = _pair_map_row(pairs[q], prev[pairs[q]], base, frac, W, ids, cf, cj)
+        for x in range(nn):
+            cnt[vid[ids[x]] + 1] += nn
+    for i in range(n):
+        cnt[i + 1] += cnt[i]
+    fill = cnt[:-1].copy()
+    cols = np.empty(cnt[n], dtype=np.int64)
+    vals = np.empty(cnt[n])
+    for q in range(pairs.shape[0]):
+        nn = _pair_map_row(pairs[q], prev[pairs[q]], base, frac, W, ids, cf, cj)
+        w = wts[q]
+        for x in range(nn):
+            r = vid[ids[x]]
+            for y in range(nn):
+                cols[fill[r]] = vid[ids[y]]
+                vals[fill[r]] = w * cf[x] * cf[y]
+                fill[r] += 1
+    marker = np.full(n, -1, dtype=np.int64)
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    out_c = np.empty(cnt[n], dtype=np.int64)
+    out_v = np.empty(cnt[n])
+    m = 0
+    for r in range(n):
+        start = m
+        for t in range(cnt[r], cnt[r + 1]):
+            c = cols[t]
+            if marker[c] < start:
+                marker[c] = m
+                out_c[m] = c
+                out_v[m] = vals[t]
+                m += 1
+            else:
+                out_v[marker[c]] += vals[t]
+        # insertion sort of the row's columns (rows are short)
+        for a in range(start + 1, m):
+            cc = out_c[a]
+            vv = out_v[a]
+            b = a - 1
+            while b >= start and out_c[b] > cc:
+                out_c[b + 1] = out_c[b]
+                out_v[b + 1] = out_v[b]
+                b -= 1
+            out_c[b + 1] = cc
+            out_v[b + 1] = vv
+        indptr[r + 1] = m
+    return out_v[:m].copy(), out_c[:m].astype(np.int32), indptr.astype(np.int32)

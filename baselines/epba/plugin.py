@@ -81,7 +81,7 @@ class _Common:
     gate_px: float = 10.0
     gate_scales: bool = False
     min_hits: int = 5
-    event_budget: int = 1_500_000
+    event_budget: int = 1_000_000
     seed: int = 0
     map_scale: int = 1
     lambda0: float = 1e-3
@@ -107,6 +107,8 @@ class _Common:
         for name in ("batch", "min_hits", "max_iter"):
             if int(getattr(self, name)) < 1:
                 raise PanoScanError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if getattr(self, "precond", "lu") not in ("lu", "jacobi"):
+            raise PanoScanError(f"precond must be 'lu' or 'jacobi', got {self.precond!r}")
         if not 0 < self.percentile <= 100:
             raise PanoScanError(f"percentile must be in (0, 100], got {self.percentile!r}")
 
@@ -125,15 +127,21 @@ class EpbaConfig(_Common):
 
     Attributes:
         gauge: weight (per pair) of the term on the map's mean that fixes its free offset.
-        smooth: weight of an optional smoothness term between neighbouring active pixels (0: pure EPBA).
+        smooth: weight of a weak smoothness term ``smooth / 2 (M_a - M_b)^2`` between 4-neighbouring active
+            pixels (0: pure EPBA). Not in the paper: a yaw sweep ties map pixels mostly along rows, so
+            without it rows drift apart and weakly observed pixels run off (on scene_000000 of quick20,
+            map-only at 500k events, the log map spanned -99..62 and the display PSNR was 7.7 dB; 0.01 gave
+            14.1 dB, affine 14.96 dB).
         cg_tol: relative residual of each step's CG solve.
         cg_maxiter: CG iterations per step at most.
+        precond: ``lu`` (map block factorised exactly by scipy's sparse LU) or ``jacobi`` (diagonal only).
     """
 
     gauge: float = 1.0
-    smooth: float = 0.0
+    smooth: float = 0.01
     cg_tol: float = 1e-4
-    cg_maxiter: int = 150
+    cg_maxiter: int = 100
+    precond: str = "lu"
 
 
 @dataclass(frozen=True)
@@ -141,10 +149,13 @@ class EmbaConfig(_Common):
     """EMBA settings (plus the shared ones of :class:`_Common`).
 
     Attributes:
-        alpha: weight of ``alpha / 2 |G|^2`` (EMBA: 5).
+        alpha: weight of ``alpha / 2 |G|^2`` (EMBA: 5, with every event of the scene).
+        alpha_per_event: scale alpha by the share of the scene's events the budget kept, so the balance
+            between the data (one term per pair) and the prior stays that of the full event stream.
     """
 
     alpha: float = 5.0
+    alpha_per_event: bool = True
 
 
 def _downsample(a: np.ndarray, f: int) -> np.ndarray:
@@ -211,7 +222,8 @@ class Epba(_Base):
         cfg = self.config
         pb, R0, act, extra = self._prepare(scene)
         with self.stage("optimise"):
-            res = S.epba_solve(pb, R0, act, cfg.lm_options(cg_tol=cfg.cg_tol, cg_maxiter=cfg.cg_maxiter),
+            res = S.epba_solve(pb, R0, act, cfg.lm_options(cg_tol=cfg.cg_tol, cg_maxiter=cfg.cg_maxiter,
+                                                           precond=cfg.precond),
                                gauge=cfg.gauge, smooth=cfg.smooth)
         return self._finish(scene, pb, res, res.map, extra)
 
@@ -226,8 +238,10 @@ class Emba(_Base):
         """Front-end, then EMBA's joint refinement; the Poisson-integrated map's display luma."""
         cfg = self.config
         pb, R0, act, extra = self._prepare(scene)
+        alpha = cfg.alpha * (pb.ev.n / max(pb.ev.n_total, 1) if cfg.alpha_per_event else 1.0)
+        extra["alpha"] = float(alpha)
         with self.stage("optimise"):
-            res = S.emba_solve(pb, R0, act, cfg.lm_options(), alpha=cfg.alpha)
+            res = S.emba_solve(pb, R0, act, cfg.lm_options(), alpha=alpha)
         with self.stage("poisson"):
             L = S.poisson_periodic(res.map)
         return self._finish(scene, pb, res, L, extra)

@@ -117,6 +117,10 @@ class LMOptions:
         fix_rotations: optimise the map only (the front-end's rotations stay).
         cg_tol: relative residual of the CG solve (EPBA).
         cg_maxiter: the most CG iterations per step (EPBA).
+        precond: EPBA's CG preconditioner: ``lu`` (block-diagonal: the inverse 3 x 3 block of every knot and
+            the whole damped map block ``H_MM`` by a sparse LU factorisation, the gauge's rank-one term by
+            Sherman-Morrison) or ``jacobi`` (3 x 3 per knot, 1 x 1 per pixel: cheap, but the map block is a
+            graph Laplacian and plain Jacobi-CG needs hundreds of iterations).
         max_step_deg: a step that turns any knot by more than this is rejected like a cost increase (a
             trust limit: the linearisation holds for small rotations; <= 0: none).
         abs_tol: converged once the cost falls below ``abs_tol`` times the initial cost (noise-free data).
@@ -132,6 +136,7 @@ class LMOptions:
     fix_rotations: bool = False
     cg_tol: float = 1e-4
     cg_maxiter: int = 200
+    precond: str = "lu"
     max_step_deg: float = 2.0
     abs_tol: float = 1e-20
     verbose: bool = False
@@ -335,13 +340,44 @@ def _epba_ops(pb: Problem, lin: dict[str, Any], act: np.ndarray, kvar: np.ndarra
     return grad, gn_matvec, dmap, blocks[free] if nr else np.zeros((0, 3, 3))
 
 
+def _map_block_solver(pb: Problem, lin: dict[str, Any], act: np.ndarray, shift: np.ndarray, smooth: float):
+    """``x -> (H_MM + R + diag(shift))^-1 x`` by a sparse LU of the assembled map block.
+
+    R holds the regularisers: the smoothness Laplacian (assembled) and the gauge's rank-one
+    ``wg / n^2 1 1^T`` (by Sherman-Morrison).
+    """
+    import scipy.sparse as sp
+
+    n = int(lin["n_act"])
+    data, indices, indptr = K.epba_map_block(lin["pairs"], pb.ev.prev, lin["w"], lin["base"], lin["frac"],
+                                             pb.shape[1], act.ravel().astype(np.int64), n)
+    A = sp.csc_matrix((data, indices, indptr), shape=(n, n))  # symmetric: its CSR arrays are its CSC arrays
+    ea, eb = lin["edges"]
+    if smooth > 0 and len(ea):
+        ones = np.full(len(ea), smooth)
+        L = sp.csc_matrix((np.concatenate([ones, ones, -ones, -ones]),
+                           (np.concatenate([ea, eb, ea, eb]), np.concatenate([ea, eb, eb, ea]))), shape=(n, n))
+        A = A + L
+    A = (A + sp.diags(shift, format="csc")).tocsc()
+    lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A")
+    u = np.full(n, math.sqrt(lin["wg"]) / max(n, 1))
+    Au = lu.solve(u)
+    den = 1.0 + float(u @ Au)
+
+    def solve(x: np.ndarray) -> np.ndarray:
+        y = lu.solve(x)
+        return y - Au * (float(u @ y) / den)
+
+    return solve
+
+
 def epba_step(pb: Problem, lin: dict[str, Any], act: np.ndarray, kvar: np.ndarray, nr: int, lam: float,
               opts: LMOptions, smooth: float, ops=None) -> tuple[np.ndarray, dict[str, Any]]:
     """One damped Gauss-Newton step of EPBA by preconditioned CG (scipy.sparse.linalg.cg).
 
-    System ``(J^T W J + R + lam D) dx = -g`` with D the diagonal of ``J^T W J + R`` (floored); the
-    preconditioner is block-Jacobi: the inverse 3 x 3 block of every knot and the inverse diagonal of
-    every map pixel, damped alike.
+    System ``(J^T W J + R + lam D) dx = -g`` with D the diagonal of ``J^T W J + R`` (floored), solved
+    matrix-free; the preconditioner is block-diagonal (``opts.precond``): the inverse 3 x 3 block of every
+    knot, and the map block either factorised exactly (sparse LU) or by its diagonal, damped alike.
     """
     grad, matvec, dmap, blocks = ops if ops is not None else _epba_ops(pb, lin, act, kvar, nr, smooth)
     floor_m = 1e-9 * max(float(dmap.max()) if dmap.size else 1.0, 1e-12)
@@ -353,13 +389,21 @@ def epba_step(pb: Problem, lin: dict[str, Any], act: np.ndarray, kvar: np.ndarra
     n = D.shape[0]
     pre_blocks = blocks + (lam * bd_d + 1e-12)[:, :, None] * np.eye(3)[None] if nr else blocks
     inv_blocks = np.linalg.inv(pre_blocks) if nr else pre_blocks
-    inv_map = 1.0 / (dmap + lam * dmap_d + 1e-300)
+    if opts.precond == "lu":
+        solve_map = _map_block_solver(pb, lin, act, lam * dmap_d + 1e-12 * float(dmap_d.max()), smooth)
+    elif opts.precond == "jacobi":
+        inv_map = 1.0 / (dmap + lam * dmap_d + 1e-300)
+
+        def solve_map(x: np.ndarray) -> np.ndarray:
+            return inv_map * x
+    else:
+        raise PanoScanError(f"precond must be 'lu' or 'jacobi', got {opts.precond!r}")
 
     def prec(x: np.ndarray) -> np.ndarray:
         out = np.empty_like(x)
         if nr:
             out[:nr] = np.einsum("kij,kj->ki", inv_blocks, x[:nr].reshape(-1, 3)).ravel()
-        out[nr:] = inv_map * x[nr:]
+        out[nr:] = solve_map(x[nr:])
         return out
 
     counter = {"n": 0}

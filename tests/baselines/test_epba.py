@@ -264,3 +264,35 @@ def test_display_normalisation_is_documented_behaviour():
     assert np.allclose(out, np.exp(L), atol=1e-6)  # linear, anchored at the maximum
     out2 = S.to_display(L + 3.0, m, percentile=100, gamma=1.0)
     assert np.allclose(out, out2, atol=1e-6)  # the log map's offset is removed
+
+
+def test_map_block_assembly_and_lu_preconditioned_step(syn):
+    pb = syn.problem
+    act = _act(syn)
+    rng = np.random.default_rng(6)
+    R = perturb(syn.R_true, 0.2, rng)
+    M = np.where(act >= 0, syn.M_true, 0.0)
+    lin = S.epba_evaluate(pb, R, M, act, smooth=0.3)
+    kvar, nr = S._kvar(len(pb.knots_us), False)
+    J = _epba_rows(pb, lin, kvar, nr, act)
+    n = lin["n_act"]
+    data, idx, ptr = K.epba_map_block(lin["pairs"], pb.ev.prev, lin["w"], lin["base"], lin["frac"], pb.shape[1],
+                                      act.ravel().astype(np.int64), n)
+    import scipy.sparse as sp
+
+    Hmm = sp.csr_matrix((data, idx, ptr), shape=(n, n)).toarray()
+    assert np.allclose(Hmm, (J.T @ J)[nr:, nr:], atol=1e-12)
+    # both preconditioners reach the same step as a dense solve (smoothness and gauge included)
+    grad, matvec, dmap, blocks = S._epba_ops(pb, lin, act, kvar, nr, 0.3)
+    Hd = np.stack([matvec(e) for e in np.eye(nr + n)], axis=1)
+    D = np.concatenate([np.einsum("kii->ki", blocks).ravel(), dmap])
+    lam = 1e-2
+    dx = np.linalg.solve(Hd + lam * np.diag(np.maximum(D, 1e-9 * D.max())), -grad)
+    for pre in ("lu", "jacobi"):
+        step, info = S.epba_step(pb, lin, act, kvar, nr, lam, S.LMOptions(precond=pre, cg_tol=1e-12,
+                                                                          cg_maxiter=5000), 0.3)
+        assert np.abs(step - dx).max() < 1e-6 * np.abs(dx).max(), pre
+        if pre == "lu":
+            n_lu = info["cg"]
+        else:
+            assert info["cg"] > n_lu  # the exact map block saves iterations

@@ -40,7 +40,28 @@ def _scores(luma, mask, traj, gt, gm, gt_traj):
     return out
 
 
+def _cached_front_end(path: Path):
+    """The plugins' front-end, run once per scene and cached in /tmp (a script-only shortcut)."""
+    from baselines.epba import plugin
+
+    orig = plugin.front_end_trajectory
+
+    def cached(name, scene):
+        f = Path(f"/tmp/fe_{name}_{path.stem}.npz")
+        if f.exists():
+            z = np.load(f)
+            return z["t"], z["q"]
+        t0 = time.perf_counter()
+        t, q = orig(name, scene)
+        np.savez(f, t=t, q=q, s=time.perf_counter() - t0)
+        return t, q
+
+    plugin.front_end_trajectory = cached
+    return orig
+
+
 def run_scene(path: Path, method: str, budget: int, verbose: bool, extra_cfg: dict) -> dict:
+    from baselines.epba import plugin
     from baselines.epba import solve as S
     from benchmark.api import Scene
     from panoscan import registry
@@ -49,22 +70,26 @@ def run_scene(path: Path, method: str, budget: int, verbose: bool, extra_cfg: di
     with SceneFile(path) as f:
         gt, gm, gt_traj = np.asarray(f.gt_luma, np.float32), np.asarray(f.gt_mask, bool), f.trajectory
         shape = gt.shape
+    orig = _cached_front_end(path)
     cls = registry.get("methods", method)
     m = cls({"event_budget": budget, "verbose": verbose, **extra_cfg})
     cfg = m.config
     rows = {}
+    alpha = 0.0
     with Scene(path, pano_shape=shape, method_name=method) as sc:
         t0 = time.perf_counter()
         pb, R0, act, extra = m._prepare(sc)
+        if method == "emba":
+            alpha = cfg.alpha * (pb.ev.n / max(pb.ev.n_total, 1) if cfg.alpha_per_event else 1.0)
         # front-end row: map only
-        opts0 = cfg.lm_options(fix_rotations=True, **({"cg_tol": cfg.cg_tol, "cg_maxiter": cfg.cg_maxiter}
-                                                        if method == "epba" else {}))
+        ekw = {"cg_tol": cfg.cg_tol, "cg_maxiter": cfg.cg_maxiter, "precond": cfg.precond} if method == "epba" else {}
+        opts0 = cfg.lm_options(fix_rotations=True, **ekw)
         ts = time.perf_counter()
         if method == "epba":
             r0 = S.epba_solve(pb, R0, act, opts0, gauge=cfg.gauge, smooth=cfg.smooth)
             logmap0 = r0.map
         else:
-            r0 = S.emba_solve(pb, R0, act, opts0, alpha=cfg.alpha)
+            r0 = S.emba_solve(pb, R0, act, opts0, alpha=alpha)
             logmap0 = S.poisson_periodic(r0.map)
         t_map_only = time.perf_counter() - ts
         rec0 = m._finish(sc, pb, r0, logmap0, dict(extra)).validated(shape)
@@ -73,11 +98,10 @@ def run_scene(path: Path, method: str, budget: int, verbose: bool, extra_cfg: di
         ts = time.perf_counter()
         with m.stage("optimise"):
             if method == "epba":
-                r1 = S.epba_solve(pb, R0, act, cfg.lm_options(cg_tol=cfg.cg_tol, cg_maxiter=cfg.cg_maxiter),
-                                  gauge=cfg.gauge, smooth=cfg.smooth)
+                r1 = S.epba_solve(pb, R0, act, cfg.lm_options(**ekw), gauge=cfg.gauge, smooth=cfg.smooth)
                 logmap1 = r1.map
             else:
-                r1 = S.emba_solve(pb, R0, act, cfg.lm_options(), alpha=cfg.alpha)
+                r1 = S.emba_solve(pb, R0, act, cfg.lm_options(), alpha=alpha)
                 with m.stage("poisson"):
                     logmap1 = S.poisson_periodic(r1.map)
         rec1 = m._finish(sc, pb, r1, logmap1, dict(extra)).validated(shape)
@@ -87,7 +111,10 @@ def run_scene(path: Path, method: str, budget: int, verbose: bool, extra_cfg: di
         rows["stages_s"] = {k: round(v, 2) for k, v in m.stage_timings.items()}
         rows["total_s"] = time.perf_counter() - t0
         rows["extra"] = extra
+        fe = Path(f"/tmp/fe_{cfg.front_end}_{path.stem}.npz")
+        rows["front_end_s"] = float(np.load(fe)["s"]) if fe.exists() else None
         np.save(f"/tmp/epba_eval_{path.stem}_{method}_{budget}.npy", np.stack([rec0.luma, rec1.luma]))
+    plugin.front_end_trajectory = orig
     return rows
 
 
