@@ -30,12 +30,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from leaderboard.results import Run
-from panoscan.errors import PanoScanError
+from panoscan.errors import PanoScanError, unknown_name
 from panoscan.provenance import short_hash
 
 __all__ = ["Cell", "Column", "Table", "metric_table", "timing_table", "build_tables", "per_scene_rows",
            "group_split", "missing_from_dataset", "is_partial", "poses_note",
-           "to_markdown", "to_latex", "to_csv", "per_scene_csv", "FORMATS", "KIND_TITLES",
+           "to_markdown", "to_latex", "to_csv", "per_scene_csv", "render", "FORMATS", "KIND_TITLES",
            "provenance_line"]
 
 FORMATS: tuple[str, ...] = ("md", "csv", "latex", "html")
@@ -120,8 +120,23 @@ def provenance_line(runs: list[Run]) -> str:
     hashes = sorted({short_hash(p.get("git_hash")) for p in provs})
     dates = sorted({str(p.get("created") or "?") for p in provs})
     when = dates[0] if len(dates) == 1 else f"{dates[0]} to {dates[-1]}"
+    ds = f"{ds}{made_from(runs[0].summary.get('dataset_identity') or {})}"
     return (f"provenance: dataset {ds}, split {split}, alignment {alignment}; panoscan {', '.join(versions)}, "
             f"git {', '.join(hashes)}; runs of {when}")
+
+
+def made_from(identity: dict[str, Any]) -> str:
+    """`` (paper preset, test split)``: the dataset's preset and, after ``generate --split``, its splits.
+
+    Empty when the dataset's manifest records no preset.
+    """
+    preset = identity.get("preset")
+    if not preset:
+        return ""
+    only = identity.get("splits_generated")
+    if not only:
+        return f" ({preset} preset)"
+    return f" ({preset} preset, {' + '.join(only)} split{'s' if len(only) > 1 else ''})"
 
 
 def _decimals(means: list[float | None]) -> int:
@@ -610,3 +625,27 @@ def to_csv(table: Table) -> str:
                 best.append(col.text)
         w.writerow(out + [";".join(best)])
     return buf.getvalue()
+
+
+def render(runs: list[Run], fmt: str = "md", **html_options: Any) -> str:
+    """The leaderboard in one format.
+
+    ``md`` and ``latex``: every table; ``csv``: the per-scene table; ``html``: one self-contained page
+    (options go to :func:`leaderboard.html.render_html`).
+
+    Raises:
+        UnknownNameError: unknown format.
+        PanoScanError: no runs.
+    """
+    if fmt not in FORMATS:
+        raise unknown_name("leaderboard format", fmt, FORMATS)
+    if not runs:
+        raise PanoScanError("no results to show")
+    if fmt == "csv":
+        return per_scene_csv(runs)
+    if fmt == "html":
+        from leaderboard.html import render_html
+
+        return render_html(runs, **html_options)
+    tables = build_tables(runs)
+    return to_markdown(tables) if fmt == "md" else to_latex(tables)

@@ -144,9 +144,14 @@ class Dataset:
         return out
 
     def identity(self) -> dict[str, Any]:
-        """What identifies the dataset in results: name, folder, the manifest's config hash and date."""
+        """What identifies the dataset in results: name, folder, the manifest's config hash and date.
+
+        Also the preset it was generated from and, for a ``generate --split`` folder, the splits it holds
+        (``splits_generated``; None: all), which the leaderboard's provenance line shows.
+        """
         return {"name": self.name, "data_dir": str(self.root.resolve()),
-                "config_hash": self.manifest.get("config_hash"), "created": self.manifest.get("created")}
+                "config_hash": self.manifest.get("config_hash"), "created": self.manifest.get("created"),
+                "preset": self.manifest.get("preset"), "splits_generated": self.manifest.get("splits_generated")}
 
     def last_command(self) -> str | None:
         """The command of the manifest's last run (see :func:`last_command`)."""

@@ -38,17 +38,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", help="procedural | synthetic | folder:PATH")
     p.add_argument("--source-arg", action="append", metavar="KEY=VALUE", default=[],
                    help="scene-source config override (repeatable), e.g. height=1024")
-    p.add_argument("--sensor", help="camera OPTICS preset: size, intrinsics, lens (dvxplorer, davis346, davis240, gen4, "
-                                    "dvs128) or pinhole:WxH:FOV; the pixel circuit is --sim-preset's")
+    p.add_argument("--sensor", help="camera preset (dvxplorer, davis346, davis240, gen4, dvs128) or pinhole:WxH:FOV")
     p.add_argument("--scan", help="yaw-sweep | yaw-pitch-rows | handheld | mixed")
     p.add_argument("--scan-arg", action="append", metavar="KEY=VALUE", default=[],
                    help="scan preset override (repeatable), e.g. duration_s=5")
     p.add_argument("--renderer", help="remap | mitsuba")
     p.add_argument("--renderer-arg", action="append", metavar="KEY=VALUE", default=[])
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--sim-preset", help="one simulator PIXEL-MODEL preset for every scene: thresholds, noise, filters "
-                                        "(ideal, clean, noisy, davis346, dvxplorer); a name shared with --sensor "
-                                        "means that camera's pixel circuit here, not its optics")
+    g.add_argument("--sim-preset", help="one simulator preset for every scene (ideal, clean, noisy, ...)")
     g.add_argument("--threshold-diversity", choices=("on", "off"),
                    help="draw thresholds/noise per scene (on) or use the clean preset (off)")
     p.add_argument("--sim-arg", action="append", metavar="KEY=VALUE", default=[],
@@ -61,7 +58,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="largest image motion in pixels between two rendered frames (the preset's by default, "
                         "v2e's one pixel; 0.5 is ESIM's: twice the frames and the render cost for ~3x smaller "
                         "event-time errors: tests/perf/perf_sampling.py)")
-    p.add_argument("--frames", action="store_true", help="also store the rendered frames in each scene file")
+    p.add_argument("--frames", action="store_true", help="also store the rendered frames in each scene file "
+                                                          "(linear luminance, white = 1)")
+    p.add_argument("--frame-every-ms", type=float, dest="frame_every_ms", metavar="MS",
+                   help="with --frames, store only the first rendered frame of every MS milliseconds (with its time)")
+    p.add_argument("--split", action="append", choices=("test", "train", "val"), dest="only_split",
+                   help="generate only this split's scenes of the configuration (repeatable), each byte-identical "
+                        "to the same scene of a full run; a later run adds the others")
     p.add_argument("--full-panoramas", action="store_true", dest="full_panoramas",
                    help="render every panorama in full (by default the procedural source renders in full only the "
                         "rows the scan sees, the rest as a preview outside the coverage mask)")
@@ -86,6 +89,8 @@ def _config(args: argparse.Namespace):  # noqa: ANN202 - returns GenerateConfig 
         over["threshold_diversity"] = args.threshold_diversity == "on"
     if args.frames:
         over["store_frames"] = True
+    if getattr(args, "frame_every_ms", None) is not None:
+        over["frame_every_ms"] = args.frame_every_ms
     if getattr(args, "full_panoramas", False):
         over["full_panoramas"] = True
     base = preset_config(args.preset)
@@ -122,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
         return _dry_run(args, cfg, executor)
     say(args, f"generating {cfg.n} scenes into {args.out} (preset {args.preset}, source {cfg.source}, "
               f"sensor {cfg.sensor}, scan {cfg.scan}, renderer {cfg.renderer})")
-    report = generate(cfg, args.out, executor=executor, progress=not (args.quiet or args.json), command=command)
+    report = generate(cfg, args.out, executor=executor, progress=not (args.quiet or args.json), command=command,
+                      splits=getattr(args, "only_split", None), preset=args.preset)
     recs = [r for r in report.manifest["scenes"].values() if r.get("scene_id") in set(report.done)]
     data = {"out": str(report.out_dir), "done": len(report.done), "skipped": len(report.skipped),
             "failed": report.failed, "redone": report.redone, "seconds": report.seconds,

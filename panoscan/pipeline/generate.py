@@ -15,7 +15,7 @@ import json
 import os
 import time
 import traceback
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,19 +33,8 @@ from panoscan.dataset import (
     write_splits,
 )
 from panoscan.errors import PanoScanError, unknown_name
-from panoscan.format import Scene, SceneWriter, file_sha256, validate
-from panoscan.geometry import Camera, coverage_mask, view_extent
-from panoscan.pipeline.dataset_card import write_card
-from panoscan.pipeline.execution import Executor, WorkerDied, check_interrupt, interruptible, run_tasks
 from panoscan.provenance import provenance
-from panoscan.trajectories import sample_scan
-from renderers import create as create_renderer
 from renderers.base import Renderer
-from renderers.gt import gt_luma
-from renderers.sampling import DEFAULT_MAX_PX, DEFAULT_MIN_RATE_HZ, plan_render_times
-from renderers.sources import open_source
-from simulator import EventSimulator, SimulatorConfig
-from simulator.config import RandomizationRanges
 
 __all__ = [
     "MANIFEST_SCHEMA_VERSION", "SPLITS", "GenerateConfig", "PRESETS", "preset_config", "scene_id",
@@ -67,16 +56,13 @@ class GenerateConfig:
         seed: the global seed.
         source: scene source spec: a registry name (``procedural``, ``synthetic``) or ``folder:PATH``.
         source_config: keyword overrides for the source's config.
-        sensor: the camera's optics: a :meth:`panoscan.geometry.Camera.preset` name (``dvxplorer``,
-            ``davis346``, ...: size, intrinsics, distortion) or ``pinhole:WxH:HFOV_DEG``. Not the pixel model.
+        sensor: a camera preset name (``dvxplorer``, ``davis346``, ...) or ``pinhole:WxH:HFOV_DEG``.
         scan: trajectory preset (``yaw-sweep``, ``yaw-pitch-rows``, ``handheld``, ``mixed``).
         scan_overrides: overrides of the scan preset's config fields (e.g. ``{"duration_s": 1.0}``).
         renderer: renderer name (``remap`` or ``mitsuba``).
         renderer_config: keyword overrides for the renderer.
-        sim_preset: the pixel model: a :meth:`simulator.SimulatorConfig.preset` name (thresholds, noise,
-            filters); None draws per-scene parameters (threshold diversity) when ``threshold_diversity`` is on,
-            else uses ``clean``. The ``davis346`` / ``dvxplorer`` names of both tables are the same cameras:
-            ``sensor`` takes their optics, ``sim_preset`` their pixel circuit; they are set independently.
+        sim_preset: a simulator preset; None draws per-scene parameters (threshold diversity) when
+            ``threshold_diversity`` is on, else uses ``clean``.
         threshold_diversity: draw contrast thresholds, noise and filter parameters per scene.
         sim_overrides: fixed overrides applied after the preset or the draw.
         gt_height: ground-truth panorama height (W = 2H).
@@ -95,7 +81,11 @@ class GenerateConfig:
             full only the rows the scan's views sample (plus a margin), bit-identical to a whole render there,
             and the rest as a preview: ground truth outside the coverage mask, which no metric scores.
         chunk_frames: frames rendered per batch (memory is O(chunk_frames x sensor)).
-        store_frames: also store the rendered frames (``/frames``) for debugging and E2VID training.
+        store_frames: also store the rendered frames (``/frames``, ``/frames_t``) for debugging and E2VID
+            training: linear luminance relative to the panorama's white (``Y / Y_white``, white = 1, as
+            docs/FORMAT.md says), whatever ``white_level`` the simulator saw.
+        frame_every_ms: with ``store_frames``, store only the first rendered frame of every ``frame_every_ms``
+            ms since the scan's first frame (with its own time); None stores every rendered frame.
     """
 
     n: int = 4370
@@ -113,13 +103,14 @@ class GenerateConfig:
     threshold_diversity: bool = True
     sim_overrides: dict[str, Any] = field(default_factory=dict)
     gt_height: int = 512
-    max_px: float = DEFAULT_MAX_PX
-    min_rate_hz: float = DEFAULT_MIN_RATE_HZ
+    max_px: float = 1.0
+    min_rate_hz: float = 100.0
     trajectory_rate_hz: float = 1000.0
     white_level: float = 1.0
     full_panoramas: bool = False
     chunk_frames: int = 32
     store_frames: bool = False
+    frame_every_ms: float | None = None
 
     def __post_init__(self) -> None:
         if int(self.n) < 1:
@@ -138,6 +129,11 @@ class GenerateConfig:
             raise PanoScanError(f"chunk_frames must be >= 1, got {self.chunk_frames}")
         if float(self.white_level) <= 0:
             raise PanoScanError(f"white_level must be > 0, got {self.white_level}")
+        if self.frame_every_ms is not None:
+            if not float(self.frame_every_ms) * 1000.0 >= 1.0:
+                raise PanoScanError(f"--frame-every-ms must be >= 0.001 (one microsecond), got {self.frame_every_ms}")
+            if not self.store_frames:
+                raise PanoScanError("--frame-every-ms needs --frames (it says which rendered frames to store)")
 
 
 #: Named configurations. ``paper`` is PanoScan as the E2Pano paper describes it; ``quick`` is what
@@ -167,8 +163,13 @@ def preset_config(name: str, **overrides: Any) -> GenerateConfig:
     return dataclasses.replace(base, **overrides) if overrides else base
 
 
-#: Bumped when scene content changes in a way that no configuration field shows (a new algorithm);
-#: what each version changed: docs/CHANGELOG.md.
+#: Bumped when scene content changes in a way that no configuration field shows (a new algorithm).
+#: 2: the remap renderer's angles in float32 (sample positions move by <= 2.5e-4 px), the simulator's
+#: passes in float64 like its walk (41 of 2.02 M events of a test clip moved). 3: the simulator's quiet
+#: pixels advance their filter in one step within ``filter_quiet_tolerance`` (a new field, so the hash moves
+#: anyway; the version says the algorithm changed with it). 4: render times bound each trajectory segment's
+#: image motion along its own rotation axis (``renderers.sampling.flow_speeds``), not the worst axis's; the
+#: procedural source renders in full only the rows the scan sees (``full_panoramas`` off).
 CONTENT_VERSION = 4
 
 
@@ -179,6 +180,9 @@ def effective_defaults(cfg: GenerateConfig) -> dict[str, Any]:
     :data:`CONTENT_VERSION`. A release that changes any of them makes other scenes, so they are part of
     :func:`config_hash`: a dataset is never resumed with mixed content.
     """
+    from simulator import SimulatorConfig
+    from simulator.config import RandomizationRanges
+
     source_config = getattr(_source(cfg), "config", None)
     return {"content_version": CONTENT_VERSION, "simulator": to_dict(SimulatorConfig()),
             "ranges": to_dict(RandomizationRanges()), "renderer": to_dict(_renderer(cfg).config),
@@ -189,7 +193,11 @@ def config_hash(cfg: GenerateConfig) -> str:
     """A digest of everything that decides scene content (``n`` excluded: adding scenes keeps the others)."""
     d = to_dict(cfg)
     d.pop("n")
+    if d.get("frame_every_ms") is None:
+        d.pop("frame_every_ms", None)  # the field's default: datasets made before it keep their hash
     d["effective_defaults"] = effective_defaults(cfg)
+    if cfg.store_frames:
+        d["frames_white"] = 1.0  # frames stored relative to Y_white (they were Y, white = Y_white, before)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -208,18 +216,9 @@ def scene_seeds(seed: int, index: int) -> dict[str, Any]:
 
 
 def draw_scan(cfg: GenerateConfig, rng: np.random.Generator) -> Any:
-    """The scan ``cfg`` draws from ``rng`` (a scene's is ``scene_seeds(seed, index)["scan"]``).
+    """The scan ``cfg`` draws from ``rng`` (a scene's is ``scene_seeds(seed, index)["scan"]``)."""
+    from panoscan.trajectories import sample_scan
 
-    ``file:PATH`` re-plays a recorded trajectory (:func:`panoscan.trajectory_files.trajectory_from_file`;
-    scan overrides ``time_scale``, ``anchor``, ``camera_axes``, ``format``, ``max_translation_m``).
-    """
-    if cfg.scan.startswith("file:"):  # a preset's own scan overrides (e.g. duration_s) describe drawn scans
-        from panoscan.trajectories import SCAN_PRESETS, scan_config
-        from panoscan.trajectory_files import trajectory_from_file
-
-        drawn = {f.name for p in SCAN_PRESETS for f in dataclasses.fields(scan_config(p))}
-        args = {k: v for k, v in dict(cfg.scan_overrides).items() if k not in drawn}
-        return trajectory_from_file(cfg.scan[5:], rate_hz=cfg.trajectory_rate_hz, **args)
     return sample_scan(cfg.scan, rng, rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
 
 
@@ -231,15 +230,9 @@ def scene_split(cfg: GenerateConfig, index: int) -> str:
 
 
 def resolve_sensor(spec: str) -> Any:
-    """A :class:`panoscan.geometry.Camera` from a preset name, ``pinhole:WxH:HFOV_DEG`` or ``file:PATH``.
+    """A :class:`panoscan.geometry.Camera` from a preset name or ``pinhole:WxH:HFOV_DEG``."""
+    from panoscan.geometry import Camera
 
-    ``file:PATH`` is a calibration file that states its size (ROS camera_info / Kalibr YAML, Camera JSON;
-    :func:`panoscan.calibration_files.read_calibration_file`).
-    """
-    if spec.startswith("file:"):
-        from panoscan.calibration_files import read_calibration_file
-
-        return read_calibration_file(spec[5:])
     if spec.startswith("pinhole:"):
         try:
             _, size, fov = spec.split(":")
@@ -252,6 +245,8 @@ def resolve_sensor(spec: str) -> Any:
 
 def simulator_config(cfg: GenerateConfig, rng: np.random.Generator) -> Any:
     """The simulator parameters of one scene: a preset, or a per-scene draw (threshold diversity)."""
+    from simulator import SimulatorConfig
+
     if cfg.sim_preset is not None:
         sim_cfg = SimulatorConfig.preset(cfg.sim_preset)
     elif cfg.threshold_diversity:
@@ -285,12 +280,16 @@ class _Stages:
 
 def _source(cfg: GenerateConfig) -> Any:
     """The config's scene source, opened once per process."""
+    from renderers.sources import open_source
+
     return _cached(f"source:{cfg.source}:{json.dumps(cfg.source_config, sort_keys=True)}",
                    lambda: open_source(cfg.source, **cfg.source_config))
 
 
 def _renderer(cfg: GenerateConfig) -> Any:
     """The config's renderer, created once per process."""
+    from renderers import create as create_renderer
+
     return _cached(f"renderer:{cfg.renderer}:{json.dumps(cfg.renderer_config, sort_keys=True)}",
                    lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
 
@@ -329,6 +328,8 @@ VISIBLE_MARGIN = 1.0 / 180.0
 
 def _visible_hint(source: Any, camera: Any, traj: Any) -> dict[str, Any]:
     """``{"visible": (v0, v1)}`` for a source whose ``panorama`` takes the band of heights the scan sees."""
+    from panoscan.geometry import view_extent
+
     if not _takes(source.panorama, "visible"):
         return {}
     v0, v1 = view_extent(camera, traj.q)
@@ -376,6 +377,13 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     ``max_frames`` stops after that many frames (used by ``--dry-run`` to calibrate); such a scene is
     not a dataset scene. Memory is bounded by one chunk of frames and one panorama, whatever the scan length.
     """
+    from panoscan.format import SceneWriter, file_sha256
+    from panoscan.geometry import coverage_mask
+    from panoscan.pipeline.execution import check_interrupt
+    from renderers.gt import gt_luma
+    from renderers.sampling import plan_render_times
+    from simulator import EventSimulator
+
     stages = _Stages()
     t0 = time.perf_counter()
     sid = scene_id(index)
@@ -405,6 +413,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     n_pos = 0
     # one frame buffer for all the chunks (a fresh array a chunk costs its page faults every time)
     buf = np.empty((int(cfg.chunk_frames), camera.height, camera.width), np.float32) if _fills(renderer) else None
+    last_slot = -1  # the frame-stride slot of the last stored frame
     with SceneWriter(final, width=camera.width, height=camera.height) as writer:
         writer.write_calibration(camera)
         for start in range(0, len(times), int(cfg.chunk_frames)):
@@ -421,7 +430,10 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
                 n_pos += int(np.count_nonzero(ev["p"] > 0))
                 t0 = stages.add("write", t0)
             if cfg.store_frames:
-                writer.append_frames((frames * np.float32(float(pano.y_white) / cfg.white_level)).astype(np.float32), t_chunk)
+                keep, last_slot = frame_stride(t_chunk, cfg.frame_every_ms, int(times[0]), last_slot)
+                if len(keep):  # the renderer saw Y * white_level / Y_white: stored relative to white
+                    writer.append_frames((frames[keep] * np.float32(1.0 / cfg.white_level)).astype(np.float32),
+                                         t_chunk[keep])
                 t0 = stages.add("write", t0)
         writer.write_trajectory(traj.t_us, traj.q)
         H = int(cfg.gt_height)
@@ -444,13 +456,33 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     sha = file_sha256(final)
     stages.add("checksum", t0)
     rec = scene_record(index, split, final, sha, n_events=n_events, n_pos=n_pos, traj=traj, frames=len(times),
-                       panorama=pano.id, thresholds=(float(sim_cfg.pos_threshold), float(sim_cfg.neg_threshold)))
+                       panorama=pano.id, thresholds=_thresholds(to_dict(sim_cfg)))
     rec["timings"] = stages.seconds
     return rec
 
 
+def frame_stride(t_us: np.ndarray, every_ms: float | None, t_first_us: int, last_slot: int
+                 ) -> tuple[np.ndarray, int]:
+    """Which frames of a chunk to store: the first rendered frame of each ``every_ms`` slot since ``t_first_us``.
+
+    Args:
+        t_us: the chunk's frame times (increasing).
+        every_ms: the stride (None: every frame).
+        t_first_us: the scan's first frame time (slot 0 starts there).
+        last_slot: the slot of the last frame stored so far (-1 before the first).
+
+    Returns:
+        (indices into the chunk, the slot of the last stored frame after it).
+    """
+    t = np.asarray(t_us, dtype=np.int64)
+    if every_ms is None or len(t) == 0:
+        return np.arange(len(t)), last_slot
+    slots = (t - int(t_first_us)) // max(int(round(float(every_ms) * 1000.0)), 1)
+    prev = np.concatenate([[last_slot], slots[:-1]])
+    return np.flatnonzero(slots > prev), max(int(slots[-1]), last_slot)
+
+
 def _thresholds(sim: dict[str, Any]) -> tuple[float, float]:
-    """The thresholds recorded in a scene file's ``simulator`` attribute (NaN where a file lacks them)."""
     return (float(sim.get("pos_threshold", float("nan"))), float(sim.get("neg_threshold", float("nan"))))
 
 
@@ -497,6 +529,8 @@ def _adopt(path: Path, cfg: GenerateConfig, index: int, known: dict[str, Any] | 
     does not know (renamed into place just before a crash, so its record never came back) is kept only when
     it validates in full and was made by this config for this index; its record is rebuilt from the file.
     """
+    from panoscan.format import Scene, file_sha256, validate
+
     try:
         sha = file_sha256(path)
     except PanoScanError as exc:
@@ -585,15 +619,34 @@ class GenerateReport:
 
 def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: Any = None,
              progress: bool = True, command: str | None = None,
-             on_record: Callable[[dict[str, Any]], None] | None = None) -> GenerateReport:
+             on_record: Callable[[dict[str, Any]], None] | None = None, splits: Sequence[str] | None = None,
+             preset: str | None = None) -> GenerateReport:
     """Generate (or resume) the dataset described by ``cfg`` into ``out_dir``.
 
     Complete scenes with valid checksums are kept; partial files are removed and redone; a scene that
     fails is recorded in the manifest with its error, and the others go on.
+
+    ``splits`` (e.g. ``["test"]``) makes only those splits' scenes of the full configuration: each is
+    byte-identical to the same scene of a full run (same config, same seeds; with ``SOURCE_DATE_EPOCH`` set
+    the dates too), and only those splits' files are written. The manifest records ``splits_generated``
+    (absent: all); a later run with other splits, or none (all), adds the rest. ``preset`` (the name the
+    config came from) is recorded in the manifest for provenance.
     """
+    from panoscan.pipeline.execution import Executor, WorkerDied, interruptible, run_tasks
+
     executor = executor or Executor()
     out = Path(out_dir)
     manifest = _resumable_manifest(cfg, out)
+    chosen = None if splits is None else sorted(set(splits))
+    for sp in chosen or ():
+        if sp not in SPLITS:
+            raise unknown_name("split", sp, SPLITS)
+    # the splits this folder holds after the run: None = all (a full run now or before, which records none)
+    if chosen is None or (manifest is not None and "splits_generated" not in manifest):
+        generated = None
+    else:
+        generated = sorted(set((manifest or {}).get("splits_generated") or []) | set(chosen))
+    preset = preset or (manifest or {}).get("preset")
     chash = config_hash(cfg)
     preflight(cfg)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
@@ -604,6 +657,8 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
 
     todo, skipped, redone = [], [], {}
     for index in range(int(cfg.n)):
+        if chosen is not None and scene_split(cfg, index) not in chosen:
+            continue  # another split's scene: neither made nor touched
         sid = scene_id(index)
         path = out / "scenes" / f"{sid}.h5"
         if path.exists():
@@ -638,10 +693,12 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
             "config_hash": chash, "seed": int(cfg.seed), "n": int(cfg.n), "counts": counts,
             "failed": sorted(s for s, r in records.items() if r.get("status") != "complete"),
             "created": created, "provenance": provenance(), "runs": history,
+            **({} if generated is None else {"splits_generated": generated}),
+            **({"preset": preset} if preset else {}),
             "scenes": dict(sorted(records.items())),
         }
 
-    _write_splits(cfg, out)
+    _write_splits(cfg, out, generated)
     write_json_atomic(out / "manifest.json", snapshot())
     done: list[str] = []
     failed: dict[str, str] = {}
@@ -694,15 +751,19 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
                 partial.unlink()
             except OSError:
                 pass
+    from panoscan.pipeline.dataset_card import write_card
 
     write_card(out, final, command=command)
     return GenerateReport(out, done, skipped, failed, time.perf_counter() - started, final, redone)
 
 
-def _write_splits(cfg: GenerateConfig, out: Path) -> None:
-    members: dict[str, list[str]] = {s: [] for s in SPLITS}
+def _write_splits(cfg: GenerateConfig, out: Path, only: Sequence[str] | None = None) -> None:
+    """Write the split files: all of them, or only the splits ``only`` names (a ``--split`` run)."""
+    members: dict[str, list[str]] = {s: [] for s in SPLITS if only is None or s in only}
     for index in range(int(cfg.n)):
-        members[scene_split(cfg, index)].append(scene_id(index))
+        sp = scene_split(cfg, index)
+        if sp in members:
+            members[sp].append(scene_id(index))
     write_splits(out, members)
 
 
@@ -716,6 +777,8 @@ def _progress(total: int, enabled: bool) -> Any:
 
 def iter_expected_frames(cfg: GenerateConfig, indices: list[int]) -> Iterator[int]:
     """The planned frame count of each scene (drawing its scan only; nothing is rendered)."""
+    from renderers.sampling import plan_render_times
+
     camera = resolve_sensor(cfg.sensor)
     for index in indices:
         traj = draw_scan(cfg, scene_seeds(cfg.seed, index)["scan"])
