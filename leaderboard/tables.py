@@ -30,12 +30,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from leaderboard.results import Run
-from panoscan.errors import PanoScanError, unknown_name
+from panoscan.errors import PanoScanError
 from panoscan.provenance import short_hash
 
 __all__ = ["Cell", "Column", "Table", "metric_table", "timing_table", "build_tables", "per_scene_rows",
            "group_split", "missing_from_dataset", "is_partial", "poses_note",
-           "to_markdown", "to_latex", "to_csv", "per_scene_csv", "render", "FORMATS", "KIND_TITLES",
+           "to_markdown", "to_latex", "to_csv", "per_scene_csv", "FORMATS", "KIND_TITLES",
            "provenance_line"]
 
 FORMATS: tuple[str, ...] = ("md", "csv", "latex", "html")
@@ -625,27 +625,3 @@ def to_csv(table: Table) -> str:
                 best.append(col.text)
         w.writerow(out + [";".join(best)])
     return buf.getvalue()
-
-
-def render(runs: list[Run], fmt: str = "md", **html_options: Any) -> str:
-    """The leaderboard in one format.
-
-    ``md`` and ``latex``: every table; ``csv``: the per-scene table; ``html``: one self-contained page
-    (options go to :func:`leaderboard.html.render_html`).
-
-    Raises:
-        UnknownNameError: unknown format.
-        PanoScanError: no runs.
-    """
-    if fmt not in FORMATS:
-        raise unknown_name("leaderboard format", fmt, FORMATS)
-    if not runs:
-        raise PanoScanError("no results to show")
-    if fmt == "csv":
-        return per_scene_csv(runs)
-    if fmt == "html":
-        from leaderboard.html import render_html
-
-        return render_html(runs, **html_options)
-    tables = build_tables(runs)
-    return to_markdown(tables) if fmt == "md" else to_latex(tables)

@@ -38,14 +38,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", help="procedural | synthetic | folder:PATH")
     p.add_argument("--source-arg", action="append", metavar="KEY=VALUE", default=[],
                    help="scene-source config override (repeatable), e.g. height=1024")
-    p.add_argument("--sensor", help="camera preset (dvxplorer, davis346, davis240, gen4, dvs128) or pinhole:WxH:FOV")
+    p.add_argument("--sensor", help="camera OPTICS preset: size, intrinsics, lens (dvxplorer, davis346, davis240, gen4, "
+                                    "dvs128) or pinhole:WxH:FOV; the pixel circuit is --sim-preset's")
     p.add_argument("--scan", help="yaw-sweep | yaw-pitch-rows | handheld | mixed")
     p.add_argument("--scan-arg", action="append", metavar="KEY=VALUE", default=[],
                    help="scan preset override (repeatable), e.g. duration_s=5")
     p.add_argument("--renderer", help="remap | mitsuba")
     p.add_argument("--renderer-arg", action="append", metavar="KEY=VALUE", default=[])
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--sim-preset", help="one simulator preset for every scene (ideal, clean, noisy, ...)")
+    g.add_argument("--sim-preset", help="one simulator PIXEL-MODEL preset for every scene: thresholds, noise, filters "
+                                        "(ideal, clean, noisy, davis346, dvxplorer); a name shared with --sensor "
+                                        "means that camera's pixel circuit here, not its optics")
     g.add_argument("--threshold-diversity", choices=("on", "off"),
                    help="draw thresholds/noise per scene (on) or use the clean preset (off)")
     p.add_argument("--sim-arg", action="append", metavar="KEY=VALUE", default=[],

@@ -33,8 +33,19 @@ from panoscan.dataset import (
     write_splits,
 )
 from panoscan.errors import PanoScanError, unknown_name
+from panoscan.format import Scene, SceneWriter, file_sha256, validate
+from panoscan.geometry import Camera, coverage_mask, view_extent
+from panoscan.pipeline.dataset_card import write_card
+from panoscan.pipeline.execution import Executor, WorkerDied, check_interrupt, interruptible, run_tasks
 from panoscan.provenance import provenance
+from panoscan.trajectories import sample_scan
+from renderers import create as create_renderer
 from renderers.base import Renderer
+from renderers.gt import gt_luma
+from renderers.sampling import DEFAULT_MAX_PX, DEFAULT_MIN_RATE_HZ, plan_render_times
+from renderers.sources import open_source
+from simulator import EventSimulator, SimulatorConfig
+from simulator.config import RandomizationRanges
 
 __all__ = [
     "MANIFEST_SCHEMA_VERSION", "SPLITS", "GenerateConfig", "PRESETS", "preset_config", "scene_id",
@@ -56,13 +67,16 @@ class GenerateConfig:
         seed: the global seed.
         source: scene source spec: a registry name (``procedural``, ``synthetic``) or ``folder:PATH``.
         source_config: keyword overrides for the source's config.
-        sensor: a camera preset name (``dvxplorer``, ``davis346``, ...) or ``pinhole:WxH:HFOV_DEG``.
+        sensor: the camera's optics: a :meth:`panoscan.geometry.Camera.preset` name (``dvxplorer``,
+            ``davis346``, ...: size, intrinsics, distortion) or ``pinhole:WxH:HFOV_DEG``. Not the pixel model.
         scan: trajectory preset (``yaw-sweep``, ``yaw-pitch-rows``, ``handheld``, ``mixed``).
         scan_overrides: overrides of the scan preset's config fields (e.g. ``{"duration_s": 1.0}``).
         renderer: renderer name (``remap`` or ``mitsuba``).
         renderer_config: keyword overrides for the renderer.
-        sim_preset: a simulator preset; None draws per-scene parameters (threshold diversity) when
-            ``threshold_diversity`` is on, else uses ``clean``.
+        sim_preset: the pixel model: a :meth:`simulator.SimulatorConfig.preset` name (thresholds, noise,
+            filters); None draws per-scene parameters (threshold diversity) when ``threshold_diversity`` is on,
+            else uses ``clean``. The ``davis346`` / ``dvxplorer`` names of both tables are the same cameras:
+            ``sensor`` takes their optics, ``sim_preset`` their pixel circuit; they are set independently.
         threshold_diversity: draw contrast thresholds, noise and filter parameters per scene.
         sim_overrides: fixed overrides applied after the preset or the draw.
         gt_height: ground-truth panorama height (W = 2H).
@@ -103,8 +117,8 @@ class GenerateConfig:
     threshold_diversity: bool = True
     sim_overrides: dict[str, Any] = field(default_factory=dict)
     gt_height: int = 512
-    max_px: float = 1.0
-    min_rate_hz: float = 100.0
+    max_px: float = DEFAULT_MAX_PX
+    min_rate_hz: float = DEFAULT_MIN_RATE_HZ
     trajectory_rate_hz: float = 1000.0
     white_level: float = 1.0
     full_panoramas: bool = False
@@ -163,13 +177,8 @@ def preset_config(name: str, **overrides: Any) -> GenerateConfig:
     return dataclasses.replace(base, **overrides) if overrides else base
 
 
-#: Bumped when scene content changes in a way that no configuration field shows (a new algorithm).
-#: 2: the remap renderer's angles in float32 (sample positions move by <= 2.5e-4 px), the simulator's
-#: passes in float64 like its walk (41 of 2.02 M events of a test clip moved). 3: the simulator's quiet
-#: pixels advance their filter in one step within ``filter_quiet_tolerance`` (a new field, so the hash moves
-#: anyway; the version says the algorithm changed with it). 4: render times bound each trajectory segment's
-#: image motion along its own rotation axis (``renderers.sampling.flow_speeds``), not the worst axis's; the
-#: procedural source renders in full only the rows the scan sees (``full_panoramas`` off).
+#: Bumped when scene content changes in a way that no configuration field shows (a new algorithm);
+#: what each version changed: docs/CHANGELOG.md.
 CONTENT_VERSION = 4
 
 
@@ -180,9 +189,6 @@ def effective_defaults(cfg: GenerateConfig) -> dict[str, Any]:
     :data:`CONTENT_VERSION`. A release that changes any of them makes other scenes, so they are part of
     :func:`config_hash`: a dataset is never resumed with mixed content.
     """
-    from simulator import SimulatorConfig
-    from simulator.config import RandomizationRanges
-
     source_config = getattr(_source(cfg), "config", None)
     return {"content_version": CONTENT_VERSION, "simulator": to_dict(SimulatorConfig()),
             "ranges": to_dict(RandomizationRanges()), "renderer": to_dict(_renderer(cfg).config),
@@ -216,9 +222,18 @@ def scene_seeds(seed: int, index: int) -> dict[str, Any]:
 
 
 def draw_scan(cfg: GenerateConfig, rng: np.random.Generator) -> Any:
-    """The scan ``cfg`` draws from ``rng`` (a scene's is ``scene_seeds(seed, index)["scan"]``)."""
-    from panoscan.trajectories import sample_scan
+    """The scan ``cfg`` draws from ``rng`` (a scene's is ``scene_seeds(seed, index)["scan"]``).
 
+    ``file:PATH`` re-plays a recorded trajectory (:func:`panoscan.trajectory_files.trajectory_from_file`;
+    scan overrides ``time_scale``, ``anchor``, ``camera_axes``, ``format``, ``max_translation_m``).
+    """
+    if cfg.scan.startswith("file:"):  # a preset's own scan overrides (e.g. duration_s) describe drawn scans
+        from panoscan.trajectories import SCAN_PRESETS, scan_config
+        from panoscan.trajectory_files import trajectory_from_file
+
+        drawn = {f.name for p in SCAN_PRESETS for f in dataclasses.fields(scan_config(p))}
+        args = {k: v for k, v in dict(cfg.scan_overrides).items() if k not in drawn}
+        return trajectory_from_file(cfg.scan[5:], rate_hz=cfg.trajectory_rate_hz, **args)
     return sample_scan(cfg.scan, rng, rate_hz=cfg.trajectory_rate_hz, **dict(cfg.scan_overrides))
 
 
@@ -230,9 +245,15 @@ def scene_split(cfg: GenerateConfig, index: int) -> str:
 
 
 def resolve_sensor(spec: str) -> Any:
-    """A :class:`panoscan.geometry.Camera` from a preset name or ``pinhole:WxH:HFOV_DEG``."""
-    from panoscan.geometry import Camera
+    """A :class:`panoscan.geometry.Camera` from a preset name, ``pinhole:WxH:HFOV_DEG`` or ``file:PATH``.
 
+    ``file:PATH`` is a calibration file that states its size (ROS camera_info / Kalibr YAML, Camera JSON;
+    :func:`panoscan.calibration_files.read_calibration_file`).
+    """
+    if spec.startswith("file:"):
+        from panoscan.calibration_files import read_calibration_file
+
+        return read_calibration_file(spec[5:])
     if spec.startswith("pinhole:"):
         try:
             _, size, fov = spec.split(":")
@@ -245,8 +266,6 @@ def resolve_sensor(spec: str) -> Any:
 
 def simulator_config(cfg: GenerateConfig, rng: np.random.Generator) -> Any:
     """The simulator parameters of one scene: a preset, or a per-scene draw (threshold diversity)."""
-    from simulator import SimulatorConfig
-
     if cfg.sim_preset is not None:
         sim_cfg = SimulatorConfig.preset(cfg.sim_preset)
     elif cfg.threshold_diversity:
@@ -280,16 +299,12 @@ class _Stages:
 
 def _source(cfg: GenerateConfig) -> Any:
     """The config's scene source, opened once per process."""
-    from renderers.sources import open_source
-
     return _cached(f"source:{cfg.source}:{json.dumps(cfg.source_config, sort_keys=True)}",
                    lambda: open_source(cfg.source, **cfg.source_config))
 
 
 def _renderer(cfg: GenerateConfig) -> Any:
     """The config's renderer, created once per process."""
-    from renderers import create as create_renderer
-
     return _cached(f"renderer:{cfg.renderer}:{json.dumps(cfg.renderer_config, sort_keys=True)}",
                    lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
 
@@ -328,8 +343,6 @@ VISIBLE_MARGIN = 1.0 / 180.0
 
 def _visible_hint(source: Any, camera: Any, traj: Any) -> dict[str, Any]:
     """``{"visible": (v0, v1)}`` for a source whose ``panorama`` takes the band of heights the scan sees."""
-    from panoscan.geometry import view_extent
-
     if not _takes(source.panorama, "visible"):
         return {}
     v0, v1 = view_extent(camera, traj.q)
@@ -377,13 +390,6 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     ``max_frames`` stops after that many frames (used by ``--dry-run`` to calibrate); such a scene is
     not a dataset scene. Memory is bounded by one chunk of frames and one panorama, whatever the scan length.
     """
-    from panoscan.format import SceneWriter, file_sha256
-    from panoscan.geometry import coverage_mask
-    from panoscan.pipeline.execution import check_interrupt
-    from renderers.gt import gt_luma
-    from renderers.sampling import plan_render_times
-    from simulator import EventSimulator
-
     stages = _Stages()
     t0 = time.perf_counter()
     sid = scene_id(index)
@@ -456,7 +462,7 @@ def make_scene(cfg: GenerateConfig, index: int, out_dir: str | os.PathLike[str],
     sha = file_sha256(final)
     stages.add("checksum", t0)
     rec = scene_record(index, split, final, sha, n_events=n_events, n_pos=n_pos, traj=traj, frames=len(times),
-                       panorama=pano.id, thresholds=_thresholds(to_dict(sim_cfg)))
+                       panorama=pano.id, thresholds=(float(sim_cfg.pos_threshold), float(sim_cfg.neg_threshold)))
     rec["timings"] = stages.seconds
     return rec
 
@@ -483,6 +489,7 @@ def frame_stride(t_us: np.ndarray, every_ms: float | None, t_first_us: int, last
 
 
 def _thresholds(sim: dict[str, Any]) -> tuple[float, float]:
+    """The thresholds recorded in a scene file's ``simulator`` attribute (NaN where a file lacks them)."""
     return (float(sim.get("pos_threshold", float("nan"))), float(sim.get("neg_threshold", float("nan"))))
 
 
@@ -529,8 +536,6 @@ def _adopt(path: Path, cfg: GenerateConfig, index: int, known: dict[str, Any] | 
     does not know (renamed into place just before a crash, so its record never came back) is kept only when
     it validates in full and was made by this config for this index; its record is rebuilt from the file.
     """
-    from panoscan.format import Scene, file_sha256, validate
-
     try:
         sha = file_sha256(path)
     except PanoScanError as exc:
@@ -632,8 +637,6 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
     (absent: all); a later run with other splits, or none (all), adds the rest. ``preset`` (the name the
     config came from) is recorded in the manifest for provenance.
     """
-    from panoscan.pipeline.execution import Executor, WorkerDied, interruptible, run_tasks
-
     executor = executor or Executor()
     out = Path(out_dir)
     manifest = _resumable_manifest(cfg, out)
@@ -751,7 +754,6 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
                 partial.unlink()
             except OSError:
                 pass
-    from panoscan.pipeline.dataset_card import write_card
 
     write_card(out, final, command=command)
     return GenerateReport(out, done, skipped, failed, time.perf_counter() - started, final, redone)
@@ -777,8 +779,6 @@ def _progress(total: int, enabled: bool) -> Any:
 
 def iter_expected_frames(cfg: GenerateConfig, indices: list[int]) -> Iterator[int]:
     """The planned frame count of each scene (drawing its scan only; nothing is rendered)."""
-    from renderers.sampling import plan_render_times
-
     camera = resolve_sensor(cfg.sensor)
     for index in indices:
         traj = draw_scan(cfg, scene_seeds(cfg.seed, index)["scan"])
