@@ -69,7 +69,10 @@ class _Common:
         time_budget_s: the LM stops after this much wall time (<= 0: no limit).
         robust: ``none``, ``huber`` or ``cauchy`` (IRLS).
         robust_scale: scale of the robust loss (log-intensity units).
-        percentile: the display normalisation's anchor (percentile of the log map that maps to full scale).
+        anchor: the display normalisation's anchor (:func:`baselines.epba.solve.to_display`): ``median``
+            (the masked median of the log map at luma ``mid``) or ``percentile`` (``percentile`` at 1).
+        mid: the median anchor's luma.
+        percentile: the percentile anchor's percentile.
         gamma: display encoding of the normalised ``exp`` map (``E^(1/gamma)``).
         verbose: print the LM's iterations.
     """
@@ -90,6 +93,8 @@ class _Common:
     time_budget_s: float = 300.0
     robust: str = "none"
     robust_scale: float = 0.1
+    anchor: str = "median"
+    mid: float = 0.5
     percentile: float = 99.0
     gamma: float = 2.2
     verbose: bool = False
@@ -107,6 +112,9 @@ class _Common:
         for name in ("batch", "min_hits", "max_iter"):
             if int(getattr(self, name)) < 1:
                 raise PanoScanError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.anchor not in ("median", "percentile") or not 0 < self.mid <= 1:
+            raise PanoScanError(f"anchor must be 'median' or 'percentile' and mid in (0, 1], got {self.anchor!r}, "
+                                f"{self.mid!r}")
         if getattr(self, "precond", "lu") not in ("lu", "jacobi"):
             raise PanoScanError(f"precond must be 'lu' or 'jacobi', got {self.precond!r}")
         if not 0 < self.percentile <= 100:
@@ -205,7 +213,8 @@ class _Base(Method):
                 mask = cnt >= 0.5
             else:
                 mask = mask_m
-            luma = S.to_display(logmap, mask, percentile=cfg.percentile, gamma=cfg.gamma)
+            luma = S.to_display(logmap, mask, anchor=cfg.anchor, percentile=cfg.percentile, gamma=cfg.gamma,
+                                mid=cfg.mid)
         t_us, q = knots_to_trajectory(pb.knots_us, res.R)
         extra = {**extra, "lm": res.summary(), "photometric_rms": float(res.rms)}
         return Reconstruction(luma=luma, mask=mask, trajectory=(t_us, q), extra=extra)

@@ -578,21 +578,29 @@ def poisson_periodic(G: np.ndarray) -> np.ndarray:
     return np.real(scipy.fft.ifft(scipy.fft.idct(D, type=2, axis=0, norm="ortho"), axis=1))
 
 
-def to_display(logmap: np.ndarray, mask: np.ndarray, *, percentile: float = 99.0, gamma: float = 2.2
-               ) -> np.ndarray:
+def to_display(logmap: np.ndarray, mask: np.ndarray, *, anchor: str = "median", percentile: float = 99.0,
+               gamma: float = 2.2, mid: float = 0.5) -> np.ndarray:
     """Display luma of a log-brightness map (documented normalisation).
 
-    ``E = exp(L - L_p)`` with ``L_p`` the ``percentile`` of L over the mask (so that share of the masked
-    pixels is at or below full scale), clipped to [0, 1], then display-encoded by ``E^(1 / gamma)``
-    (gamma 1: linear). Pixels outside the mask get the masked median. The log map's offset is arbitrary
-    (EPBA/EMBA see only brightness *changes*), which the percentile anchor removes.
+    The log map's offset is arbitrary (EPBA/EMBA see only brightness *changes*); an anchor removes it.
+    ``anchor="median"``: ``luma = mid * exp((L - median(L)) / gamma)``, the masked median at ``mid``;
+    ``anchor="percentile"``: ``luma = exp((L - L_p) / gamma)``, the ``percentile`` of L at full scale. Both
+    are clipped to [0, 1]; ``exp(L / gamma)`` is the display encoding of the linear ``exp(L)`` (gamma 1:
+    linear). The median anchor is robust to a heavy tail of a few bright pixels, which with the percentile
+    anchor darkens the whole image (scene_000000 of quick20: median luma 0.43 before and 0.22 after the
+    refinement, for maps that differ little). Pixels outside the mask get the masked median.
     """
     L = np.asarray(logmap, dtype=np.float64)
     m = np.asarray(mask, dtype=bool)
     if not m.any():
         return np.full(L.shape, 0.5, dtype=np.float32)
-    ref = float(np.percentile(L[m], percentile))
-    E = np.clip(np.exp(np.minimum(L - ref, 0.0)), 0.0, 1.0) ** (1.0 / gamma)
+    if anchor == "median":
+        E = mid * np.exp(np.minimum((L - float(np.median(L[m]))) / gamma, 50.0))
+    elif anchor == "percentile":
+        E = np.exp(np.minimum(L - float(np.percentile(L[m], percentile)), 0.0) / gamma)
+    else:
+        raise PanoScanError(f"anchor must be 'median' or 'percentile', got {anchor!r}")
+    E = np.clip(E, 0.0, 1.0)
     out = np.where(m, E, float(np.median(E[m])))
     return out.astype(np.float32)
 

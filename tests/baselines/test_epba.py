@@ -260,10 +260,17 @@ def test_projection_jacobian_matches_finite_differences():
 def test_display_normalisation_is_documented_behaviour():
     L = np.log(np.linspace(0.01, 1, 100)).reshape(10, 10)
     m = np.ones((10, 10), bool)
-    out = S.to_display(L, m, percentile=100, gamma=1.0)
+    out = S.to_display(L, m, anchor="percentile", percentile=100, gamma=1.0)
     assert np.allclose(out, np.exp(L), atol=1e-6)  # linear, anchored at the maximum
-    out2 = S.to_display(L + 3.0, m, percentile=100, gamma=1.0)
+    out2 = S.to_display(L + 3.0, m, anchor="percentile", percentile=100, gamma=1.0)
     assert np.allclose(out, out2, atol=1e-6)  # the log map's offset is removed
+    med = S.to_display(L + 3.0, m, gamma=2.0)
+    assert abs(float(np.median(med)) - 0.5) < 0.01 and np.allclose(med, S.to_display(L, m, gamma=2.0))
+    tail = L.copy()
+    tail[0, :3] = 40.0  # a few wild pixels move the percentile anchor, not the median one
+    assert np.abs(S.to_display(tail, m, gamma=2.0)[1:] - med[1:]).max() < 0.03
+    with pytest.raises(Exception, match="anchor"):
+        S.to_display(L, m, anchor="max")
 
 
 def test_map_block_assembly_and_lu_preconditioned_step(syn):
