@@ -42,7 +42,7 @@ from benchmark.scoring import (
 )
 from panoscan import registry
 from panoscan.config import to_dict
-from panoscan.dataset import SPLITS, Dataset, open_dataset, read_json, scene_checksums
+from panoscan.dataset import SPLITS, Dataset, open_dataset, read_json, scene_checksums, verify_scene_files
 from panoscan.errors import PanoScanError, UnknownNameError, did_you_mean
 from panoscan.plugins import make_config
 from panoscan.provenance import provenance
@@ -104,8 +104,10 @@ def run(cfg: BenchConfig, progress: bool | Callable[[dict[str, Any]], None] = Fa
             raise PanoScanError(f"alignment {cfg.alignment!r} needs benchmark.metrics.full_reference.align: {exc}") \
                 from None
     out_root = Path(cfg.out)
+    ds = _results_dataset(out_root, ds)
     present = [sid for sid in split_ids if sid not in dataset_missing]
-    checksums = scene_checksums(ds, present, out_root / ".cache" / ds.name / "checksums.json")
+    checksums, corrupt = verify_scene_files(ds, present, out_root / ".cache" / ds.name / "checksums.json")
+    ids = [sid for sid in ids if sid not in corrupt]  # a dataset error, never counted against the method
     r = _Run(cfg, ds, method, ref, specs, checksums, out_root,
              Scoring(metrics=metric_objs, alignment=cfg.alignment, explicit=cfg.metrics is not None,
                      contexts=ContextCache(out_root / ".cache" / ds.name),
@@ -114,11 +116,12 @@ def run(cfg: BenchConfig, progress: bool | Callable[[dict[str, Any]], None] = Fa
                      uses_gt_poses=bool(method.get("uses_gt_poses", False))))
     todo, to_rescore, replaced = r.plan(ids)
     r.execute(todo, to_rescore, progress, len(ids))
-    included, stale, not_run = r.collect(split_ids, dataset_missing)
+    included, stale, not_run = r.collect(split_ids, dataset_missing + sorted(corrupt))
     summary = summarize(r.base, included, r.records, specs, unavailable, r.prov, cfg.workers, cfg.timeout_s,
                         cfg.threads, time.perf_counter() - t_run, ref, metric_objs)
     summary.update({"split_scenes": len(split_ids), "not_run": not_run, "stale": stale,
-                    "dataset_missing": dataset_missing, "replaced": replaced, "requested": ids})
+                    "dataset_missing": dataset_missing, "dataset_corrupt": corrupt, "replaced": replaced,
+                    "requested": ids})
     write_json(r.mdir / "summary.json", summary)
     return RunResult(summary=summary, summary_path=r.mdir / "summary.json", method_dir=r.mdir,
                      records={sid: r.records[sid] for sid in included})
@@ -131,6 +134,9 @@ class _Run:
                  specs: dict[str, Any], checksums: dict[str, str], out_root: Path, scoring: Scoring) -> None:
         self.cfg, self.ds, self.method, self.ref = cfg, ds, method, ref
         self.checksums, self.scoring = checksums, scoring
+        # each scene's content digest (manifest.json's content_sha256, written by generate): an identical
+        # regenerated scene has another file sha256 but the same content, so its stored results stand
+        self.content = {sid: (ds.scene_record(sid) or {}).get("content_sha256") for sid in checksums}
         self.mdir = scoring.mdir
         self.mdir.joinpath("reconstructions").mkdir(parents=True, exist_ok=True)
         self.prov = provenance()
@@ -153,7 +159,7 @@ class _Run:
         replaced: list[str] = []
         for sid in ids:
             rec = read_json(self.mdir / f"{sid}.json")
-            if rec and rec.get("scene_sha256") != self.checksums[sid]:
+            if rec and not self.same_scene(sid, rec):
                 replaced.append(sid)  # a result of another scene file (or of schema 2, which records none)
                 todo.append(sid)
                 continue
@@ -169,9 +175,19 @@ class _Run:
                 todo.append(sid)
         return todo, to_rescore, replaced
 
+    def same_scene(self, sid: str, rec: dict[str, Any]) -> bool:
+        """Whether a stored result was made from this scene: same content digest, else same file sha256.
+
+        Results before the content digest (and scenes whose manifest has none) compare file checksums.
+        """
+        if rec.get("scene_content_sha256") and self.content.get(sid):
+            return rec["scene_content_sha256"] == self.content[sid]
+        return rec.get("scene_sha256") == self.checksums[sid]
+
     def finish(self, sid: str, rec: dict[str, Any]) -> None:
         """Write a scene's record (with the run's common fields) and report it."""
-        rec = {**self.base, "scene_id": sid, "scene_sha256": self.checksums[sid], **rec,
+        rec = {**self.base, "scene_id": sid, "scene_sha256": self.checksums[sid],
+               "scene_content_sha256": self.content.get(sid), **rec,
                "provenance": {**self.prov, "created": now()}}
         write_json(self.mdir / f"{sid}.json", rec)
         self.records[sid] = rec
@@ -253,12 +269,40 @@ class _Run:
             rec = read_json(self.mdir / f"{sid}.json")
             if rec is None:
                 not_run.append(sid)
-            elif rec.get("run_key") != self.key or rec.get("scene_sha256") != self.checksums[sid]:
+            elif rec.get("run_key") != self.key or not self.same_scene(sid, rec):
                 stale.append(sid)
             else:
                 rec["skipped"] = True
                 self.records[sid] = rec
         return [sid for sid in split_ids if sid in self.records], stale, not_run
+
+
+def _results_dataset(out_root: Path, ds: Dataset) -> Dataset:
+    """``ds`` named as its results folder under ``out_root``: its own name, or ``name@<8 hex>`` of its folder.
+
+    Two datasets of one name (two folders called ``tiny``) would otherwise share ``out_root/tiny`` and
+    replace each other's per-scene results. The folder ``out_root/<name>/dataset.json`` records whose
+    results it holds (the dataset's resolved folder); a dataset from another folder gets its own
+    ``<name>@<hash of its folder>`` (the leaderboard shows it as another dataset).
+    """
+    import dataclasses
+    import hashlib
+
+    from panoscan.dataset import write_json_atomic
+
+    here = str(ds.root.resolve())
+    for name in (ds.name, f"{ds.name}@{hashlib.sha256(here.encode()).hexdigest()[:8]}"):
+        folder = out_root / name
+        owner = (read_json(folder / "dataset.json") or {}).get("data_dir")
+        if owner is None:  # results of a panoscan before dataset.json: their summaries say whose they are
+            owner = next((str(s.get("data_dir")) for s in map(read_json, sorted(folder.rglob("summary.json")))
+                          if s and s.get("data_dir")), None) if folder.is_dir() else None
+        if owner in (None, here):
+            folder.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(folder / "dataset.json", {"name": name, "data_dir": here})
+            return dataclasses.replace(ds, name=name)
+    raise PanoScanError(f"{out_root / ds.name} and its @-hashed sibling hold results of other datasets named "
+                        f"{ds.name!r}; give this one another --out or a `name` in its manifest.json")
 
 
 def _build_method(method_name: str, method_args: Any) -> tuple[type, Any, dict[str, Any], str]:
@@ -298,7 +342,7 @@ def _refuse_incomplete(ds: Dataset, split: str, ids: list[str], missing: list[st
     cmd = ds.last_command()
     again = f"rerun `{cmd}`" if cmd else "rerun the `panoscan generate` command that made it"
     n_ok = len(ids) - len(missing)
-    only = (f", or pass --complete-only (complete_only=True) to bench only the {n_ok} complete "
+    only = (f", or pass --complete-only to bench only the {n_ok} complete "
             f"scene{'s' if n_ok != 1 else ''}" if n_ok else "")
     return PanoScanError(f"{ds.root} is incomplete: {len(missing)} of the {len(ids)} chosen scenes of split "
                          f"{split!r} are not complete (no scene file, or not 'complete' in manifest.json: "

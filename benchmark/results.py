@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,13 +87,25 @@ def failure(status: str, kind: str, message: str, traceback: str = "", **extra: 
             "metrics": {}, "metric_errors": {}, **extra}
 
 
+def _num(v: float) -> float | str:
+    """A float as JSON holds it: +-inf as the string "inf" / "-inf" (which float() reads back)."""
+    return v if math.isfinite(v) else ("inf" if v > 0 else "-inf")
+
+
 def stats(values: list[float]) -> dict[str, Any]:
-    """Mean, std, min, max and count of some values (None without values)."""
+    """Mean, std, min, max and count of some values (None without values); finite-aware.
+
+    Infinite values (PSNR of a perfect reconstruction) are counted in ``n`` and ``n_inf`` and seen in
+    ``min``/``max``, but the mean and std are over the finite values only (an inf would swamp every other
+    scene); when every value is infinite the mean is that infinity and the std 0.
+    """
     if not values:
-        return {"mean": None, "std": None, "min": None, "max": None, "n": 0}
+        return {"mean": None, "std": None, "min": None, "max": None, "n": 0, "n_inf": 0}
     a = np.asarray(values, dtype=np.float64)
-    return {"mean": float(a.mean()), "std": float(a.std()), "min": float(a.min()), "max": float(a.max()),
-            "n": int(a.size)}
+    fin = a[np.isfinite(a)]
+    mean, std = (float(fin.mean()), float(fin.std())) if fin.size else (float(a[0]), 0.0)
+    return {"mean": _num(mean), "std": std, "min": _num(float(a.min())), "max": _num(float(a.max())),
+            "n": int(a.size), "n_inf": int(a.size - fin.size)}
 
 
 def summarize(base: dict[str, Any], ids: list[str], records: dict[str, dict[str, Any]], specs: dict[str, Any],

@@ -306,10 +306,12 @@ def score_reconstruction(recon: Reconstruction, scene_file: Any, info: SceneInfo
                 values[name] = None
                 undefined[name] = "; ".join(reasons)
                 continue
-            if not math.isfinite(value):
+            if math.isnan(value):
                 why = f" ({'; '.join(str(w.message) for w in caught)})" if caught else ""
-                raise PanoScanError(f"metric {name!r} returned a non-finite value ({value}){why}")
-            values[name] = value
+                raise PanoScanError(f"metric {name!r} returned NaN without a MetricWarning saying why{why}")
+            # +-inf is a value (PSNR of identical images is +inf by definition): JSON has no inf, so it is
+            # stored as the string "inf" / "-inf", which float() reads back
+            values[name] = value if math.isfinite(value) else ("inf" if value > 0 else "-inf")
         except Exception as exc:  # a failing metric is recorded, never silently dropped
             values[name] = None
             errors[name] = f"{type(exc).__name__}: {exc}"
@@ -406,10 +408,14 @@ def save_scene_images(scene_dir: Path, scene_file: Any, info: SceneInfo) -> str 
     """
     notes = []
     marker = scene_dir / "scene.json"
-    if (read_json(marker) or {}).get("scene_sha256") != info.sha256:
+    have = read_json(marker) or {}
+    if have.get("scene_sha256") != info.sha256 or have.get("events") != "signed":
         for name in ("gt.png", "events.png"):
             (scene_dir / name).unlink(missing_ok=True)
-        write_json(marker, {"scene_id": info.scene_id, "scene_sha256": info.sha256, "path": str(info.path.resolve())})
+        # events.png: net polarity (signed sums, mid-grey = no change), not counts: a count image is the
+        # accumulate method's picture again
+        write_json(marker, {"scene_id": info.scene_id, "scene_sha256": info.sha256, "path": str(info.path.resolve()),
+                            "events": "signed"})
     if info.has_gt and not (scene_dir / "gt.png").exists():
         try:
             write_png(scene_dir / "gt.png", np.asarray(scene_file.gt_luma, dtype=np.float32))
@@ -417,8 +423,8 @@ def save_scene_images(scene_dir: Path, scene_file: Any, info: SceneInfo) -> str 
             notes.append(f"gt.png: {type(exc).__name__}: {exc}")
     if info.poses != "none" and not (scene_dir / "events.png").exists():
         try:
-            emap = accumulate_events(scene_file, info.pano_shape)
-            write_png(scene_dir / "events.png", normalise_event_map(emap, 99.0))
+            emap = accumulate_events(scene_file, info.pano_shape, signed=True)
+            write_png(scene_dir / "events.png", normalise_event_map(emap, 99.0, signed=True))
         except Exception as exc:
             notes.append(f"events.png: {type(exc).__name__}: {exc}")
     return "; ".join(notes) or None

@@ -69,7 +69,7 @@ class Run:
         """
         s = self.summary
         ids = list(self.scenes)
-        for key in ("not_run", "stale", "dataset_missing"):
+        for key in ("not_run", "stale", "dataset_missing", "dataset_corrupt"):
             ids += [str(i) for i in (s.get(key) or []) if str(i) not in ids]
         return ids
 
@@ -77,6 +77,11 @@ class Run:
     def dataset_missing(self) -> list[str]:
         """Scenes of the split that were not complete in the dataset when the run was made."""
         return [str(i) for i in (self.summary.get("dataset_missing") or [])]
+
+    @property
+    def dataset_corrupt(self) -> list[str]:
+        """Scenes whose file failed its manifest checksum when the run was made (a dataset error, not run)."""
+        return sorted(str(i) for i in (self.summary.get("dataset_corrupt") or {}))
 
     def scene_sha256(self, scene_id: str) -> str | None:
         """The sha256 of the scene file the run scored (None for results that record none: schema 2)."""

@@ -139,6 +139,14 @@ def made_from(identity: dict[str, Any]) -> str:
     return f" ({preset} preset, {' + '.join(only)} split{'s' if len(only) > 1 else ''})"
 
 
+def _clip(text: str, n: int) -> str:
+    """``text`` cut to at most ``n`` characters at a word boundary, with an ellipsis when cut."""
+    if len(text) <= n:
+        return text
+    cut = text[: n - 1].rsplit(" ", 1)[0] if " " in text[: n - 1] else text[: n - 1]
+    return cut.rstrip(" ,;:") + "…"
+
+
 def _decimals(means: list[float | None]) -> int:
     """Three decimals for a column whose values are all below 10 in magnitude (SSIM, LPIPS), else two."""
     vals = [abs(m) for m in means if m is not None]
@@ -146,10 +154,17 @@ def _decimals(means: list[float | None]) -> int:
 
 
 def _stats(values: list[float]) -> tuple[float | None, float | None]:
+    """(mean, std) over the finite values, (inf, None) when every value is infinite (printed "inf").
+
+    An infinite PSNR (a perfect scene) is left out of both: it would swamp the other scenes.
+    """
     if not values:
         return None, None
-    mean = sum(values) / len(values)
-    var = sum((v - mean) ** 2 for v in values) / len(values)
+    finite = [v for v in values if math.isfinite(v)]
+    if not finite:
+        return values[0], None
+    mean = sum(finite) / len(finite)
+    var = sum((v - mean) ** 2 for v in finite) / len(finite)
     return mean, math.sqrt(var)
 
 
@@ -221,10 +236,13 @@ def _partial_note(runs: list[Run], split_ids: list[str]) -> list[str]:
         stale = set(str(i) for i in (run.summary.get("stale") or []))
         n_gone = sum(sid in gone for sid in lacking)
         n_stale = sum(sid in stale for sid in lacking)
-        n_never = len(lacking) - n_gone - n_stale
+        n_bad = sum(sid in set(run.dataset_corrupt) and sid not in gone and sid not in stale for sid in lacking)
+        n_never = len(lacking) - n_gone - n_stale - n_bad
         why = [f"{n_never} never run (bench the whole split)"] if n_never else []
         why += [f"{n_stale} with results of another configuration or scene file"] if n_stale else []
         why += [f"{n_gone} missing from the dataset (finish it with panoscan generate)"] if n_gone else []
+        why += [f"{n_bad} with a corrupt scene file (a dataset error, not the method's: regenerate them)"] \
+            if n_bad else []
         parts.append(f"{run.label}: {len(split_ids) - len(lacking)} of {len(split_ids)} scenes ({', '.join(why)})")
     if not parts:
         return []
@@ -246,7 +264,7 @@ def _metric_notes(runs: list[Run], names: list[str]) -> list[str]:
                 metrics = rec.get("metrics") or {}
                 if n in und:
                     n_und += 1
-                    reason = reason or str(und[n]).splitlines()[0][:160]
+                    reason = reason or _clip(str(und[n]).splitlines()[0], 160)
                 elif n in (rec.get("metric_errors") or {}) or (
                         "metric_errors" not in rec and n in metrics and metrics[n] is None):
                     n_err += 1
@@ -386,7 +404,7 @@ def _failure_notes(runs: list[Run]) -> list[str]:
             rec = run.per_scene.get(sid) or {}
             if rec.get("status", "ok") != "ok":
                 err = rec.get("error") or {}
-                msg = str(err.get("message") or "").splitlines()[0][:160] if err.get("message") else ""
+                msg = _clip(str(err.get("message") or "").splitlines()[0], 160) if err.get("message") else ""
                 out.append(f"{run.label} / {sid}: {rec.get('status')} ({err.get('type', '?')}: {msg})")
     return ["failures: " + "; ".join(out)] if out else []
 
@@ -521,9 +539,12 @@ def _num(cell: Cell, pm: str) -> str:
         return cell.text
     if cell.value is None:
         return "–"
-    if cell.decimals is None:
-        s = f"{cell.value:.3g}"
-        return s + (f"{pm}{cell.std:.2g}" if cell.std is not None else "")
+    if cell.decimals is None:  # timings: 3 significant digits of the value, the std to the same place
+        if not math.isfinite(cell.value) or cell.value == 0:
+            return f"{cell.value:.3g}"
+        places = max(0, 2 - math.floor(math.log10(abs(cell.value))))
+        s = f"{cell.value:.{places}f}"
+        return s + (f"{pm}{cell.std:.{places}f}" if cell.std is not None else "")
     s = f"{cell.value:.{cell.decimals}f}"
     if cell.std is not None:
         s += f"{pm}{cell.std:.{cell.decimals}f}"

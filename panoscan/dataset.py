@@ -20,7 +20,7 @@ from panoscan.format import Problem, Scene, file_sha256, validate
 
 __all__ = ["SPLITS", "MANIFEST_SCHEMA_VERSION", "Dataset", "open_dataset", "scene_checksums", "scene_id",
            "load_manifest", "last_command", "read_json", "write_text_atomic", "write_json_atomic",
-           "write_splits", "planned_ids", "validate_dataset"]
+           "write_splits", "planned_ids", "validate_dataset", "verify_scene_files"]
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 MANIFEST_SCHEMA_VERSION = 1
@@ -221,6 +221,29 @@ def scene_checksums(ds: Dataset, scene_ids: Sequence[str], cache: Path | None = 
         cache.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(cache, json.dumps(memo, indent=2, default=str, allow_nan=False), tmp_suffix=".partial")
     return out
+
+
+def verify_scene_files(ds: Dataset, scene_ids: Sequence[str], cache: Path | None = None
+                       ) -> tuple[dict[str, str], dict[str, str]]:
+    """(each scene file's own sha256, the scenes whose file does not match manifest.json's checksum, with why).
+
+    Unlike :func:`scene_checksums` this always hashes the files (once: the ``cache`` remembers a hash by
+    path, size and modification time), so a file truncated or changed after generate is caught before a
+    method runs on it: a dataset error, never the method's failure.
+
+    Raises:
+        PanoScanError: a scene file cannot be read.
+    """
+    bare = Dataset(root=ds.root, name=ds.name, manifest={})  # no manifest: scene_checksums hashes each file
+    own = scene_checksums(bare, scene_ids, cache)
+    bad: dict[str, str] = {}
+    for sid in scene_ids:
+        want = (ds.scene_record(sid) or {}).get("sha256")
+        if want and str(want) != own[sid]:
+            bad[sid] = (f"{ds.scene_path(sid)}: sha256 {own[sid][:12]}... differs from manifest.json's "
+                        f"{str(want)[:12]}... (the file changed or was cut after it was made; regenerate it: "
+                        f"rerun {'`' + str(ds.last_command()) + '`' if ds.last_command() else 'panoscan generate'})")
+    return own, bad
 
 
 # ------------------------------------------------------------------------------------------ validation

@@ -52,7 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--strict", action="store_true", help=f"exit {EXIT_FAILURES} when any scene or metric failed")
 
 
-def _fmt(v: float | None) -> str:
+def _fmt(v: float | str | None) -> str:
+    if v in ("inf", "-inf"):  # a perfect reconstruction's PSNR (results store inf as a string)
+        return str(v)
     if v is None or not math.isfinite(v):
         return "-"
     return f"{v:.4g}" if abs(v) < 1000 else f"{v:.0f}"
@@ -89,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
         text.append(f"not in this summary: {len(s.get('not_run', []))} scenes of the split never run, "
                     f"{len(s.get('stale', []))} with results of another configuration or scene file, "
                     f"{len(s.get('dataset_missing', []))} missing from the dataset (not complete)")
+    for sid, why in sorted((s.get("dataset_corrupt") or {}).items()):
+        text.append(f"DATASET ERROR {sid} (not run, not counted against the method): {why}")
     if rows:
         text += ["", table(rows, ["metric", "mean", "std", "n", "n failed", "n undefined", "direction", "kind"])]
     text += ["", f"end-to-end {_fmt(tim['end_to_end_s']['mean'])} s/scene (mean), peak memory "

@@ -38,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", help="procedural | synthetic | folder:PATH")
     p.add_argument("--source-arg", action="append", metavar="KEY=VALUE", default=[],
                    help="scene-source config override (repeatable), e.g. height=1024")
+    p.add_argument("--skip-bad", action="store_true", dest="skip_bad",
+                   help="with --source folder:PATH, skip unreadable, non-2:1 or non-finite panorama files (each "
+                        "named in the scene's source record) instead of failing (= --source-arg skip_bad=true)")
     p.add_argument("--sensor", help="camera OPTICS preset: size, intrinsics, lens (dvxplorer, davis346, davis240, gen4, "
                                     "dvs128) or pinhole:WxH:FOV; the pixel circuit is --sim-preset's")
     p.add_argument("--scan", help="yaw-sweep | yaw-pitch-rows | handheld | mixed")
@@ -106,6 +109,17 @@ def _config(args: argparse.Namespace):  # noqa: ANN202 - returns GenerateConfig 
             over[key] = {**getattr(base, key), **extra}
     if "source" in over and "source_config" not in over:
         over["source_config"] = base.source_config
+    if getattr(args, "skip_bad", False):
+        over["source_config"] = {**over.get("source_config", base.source_config), "skip_bad": True}
+    if "n" in over and "n_test" not in over and base.n and base.n_test > int(over["n"]) >= 0:
+        # --n below the preset's test count, without --test: the preset's test share scaled to --n (at least
+        # one test scene), said in the run's first line. Only then: a dataset made with a larger --n keeps its
+        # config (and resumes); --test sets it
+        scaled = min(int(over["n"]), max(1, round(base.n_test * int(over["n"]) / base.n)))
+        if scaled != base.n_test:
+            over["n_test"] = scaled
+            args.test_note = (f"; --test {scaled}: the preset's {base.n_test} test scenes of {base.n} scaled to "
+                              f"--n {over['n']} (give --test to choose)")
     return preset_config(args.preset, **over)
 
 
@@ -121,15 +135,16 @@ def _parse_value(text: str):  # noqa: ANN202
 def run(args: argparse.Namespace) -> int:
     """Generate, resume, or estimate a dataset."""
     from panoscan.pipeline.execution import Executor
-    from panoscan.pipeline.generate import generate
+    from panoscan.pipeline.generate import generate, pending_indices
 
     cfg = _config(args)
     executor = Executor(workers=args.workers, scheduler=args.scheduler)
     command = "panoscan " + " ".join(getattr(args, "argv", []) or [])
     if args.dry_run:
         return _dry_run(args, cfg, executor)
+    pending_indices(cfg, args.out)  # refuses a folder it cannot take before anything is printed or written
     say(args, f"generating {cfg.n} scenes into {args.out} (preset {args.preset}, source {cfg.source}, "
-              f"sensor {cfg.sensor}, scan {cfg.scan}, renderer {cfg.renderer})")
+              f"sensor {cfg.sensor}, scan {cfg.scan}, renderer {cfg.renderer}){getattr(args, 'test_note', '')}")
     report = generate(cfg, args.out, executor=executor, progress=not (args.quiet or args.json), command=command,
                       splits=getattr(args, "only_split", None), preset=args.preset)
     recs = [r for r in report.manifest["scenes"].values() if r.get("scene_id") in set(report.done)]

@@ -69,10 +69,12 @@ def run(args: argparse.Namespace) -> int:
         from panoscan.pipeline.inspect_scene import scene_contact_sheet
 
         out, facts = scene_contact_sheet(args.path, args.out)
-        cover = (f"coverage {100 * facts['coverage']:.1f} %" if facts.get("coverage") is not None
+        # the sheet's figure (share of the sphere, solid-angle weighted), not the share of equirect pixels
+        cover = (f"coverage {100 * facts['coverage_sphere']:.1f} % of the sphere"
+                 if facts.get("coverage_sphere") is not None
                  else f"{facts.get('content', 'scene')} file, no ground truth")
-        emit(args, {"out": str(out), **facts},
-             f"wrote {out} ({facts['events']:,} events, {cover}, {facts['frames_shown']} frames shown)")
+        frames = f", {facts['frames_shown']} frames shown" if facts.get("frames_shown") else ""
+        emit(args, {"out": str(out), **facts}, f"wrote {out} ({facts['events']:,} events, {cover}{frames})")
         return 0
     if not args.source:
         raise PanoScanError("inspect: give a scene file or --source SPEC (e.g. --source procedural)")

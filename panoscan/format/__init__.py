@@ -33,9 +33,10 @@ from panoscan.format._common import (
     build_ms_to_idx,
     file_sha256,
 )
-from panoscan.format.reader import Scene
+from panoscan.format.reader import Scene, content_digest
 from panoscan.format.validator import Problem, validate
 from panoscan.format.writer import SceneWriter
 
 __all__ = ["SCHEMA_VERSION", "REQUIRED_ATTRS", "CAPTURE_REQUIRED_ATTRS", "CONTENTS", "COMPRESSION_PRESETS",
-           "EVENT_FIELDS", "SceneWriter", "Scene", "Problem", "validate", "file_sha256", "build_ms_to_idx"]
+           "EVENT_FIELDS", "SceneWriter", "Scene", "Problem", "validate", "file_sha256", "build_ms_to_idx",
+           "content_digest"]

@@ -276,3 +276,56 @@ class Scene:
     def frames_t(self) -> np.ndarray:
         """Times (us, int64) of the stored frames."""
         return self._read("/frames_t", lambda: np.asarray(self._dataset("frames_t")[:], dtype=np.int64))
+
+
+#: Attributes a scene's content digest leaves out: when and by which code the file was written (provenance),
+#: not what it holds. The content version and every configuration are in the other attributes.
+VOLATILE_ATTRS = ("created", "git_hash", "panoscan_version", "versions", "machine")
+
+
+def content_digest(path: str | os.PathLike[str], *, block_rows: int = 1 << 20) -> str:
+    """SHA-256 of what a scene file holds, not of its bytes: every dataset and every non-volatile attribute.
+
+    Two generate runs of one config write files whose bytes differ (each stores its creation time, and HDF5
+    is free to lay chunks out differently), but whose events, ground truth, trajectory, calibration and
+    configuration are equal: their digests are equal. The digest hashes, in sorted name order, each
+    dataset's name, dtype, shape and values (read ``block_rows`` rows at a time), then each attribute but
+    :data:`VOLATILE_ATTRS` (name and raw stored value) of the file and of its groups and datasets.
+    The file's sha256 stays the integrity check; this is the identity that results are keyed by.
+
+    Raises:
+        PanoScanError: the file cannot be read as HDF5.
+    """
+    import hashlib
+
+    import h5py
+
+    h = hashlib.sha256()
+
+    def update_attrs(obj: Any, where: str) -> None:
+        for k in sorted(obj.attrs):
+            if k in VOLATILE_ATTRS:
+                continue
+            v = np.asarray(obj.attrs[k])
+            h.update(f"@{where}:{k}:{v.dtype.str}:{v.shape}\n".encode())
+            h.update(v.tobytes() if v.dtype.kind not in "OU" else repr(v.tolist()).encode())
+
+    try:
+        with h5py.File(path, "r") as f:
+            names: list[str] = []
+            f.visit(names.append)
+            update_attrs(f, "/")
+            for name in sorted(names):
+                obj = f[name]
+                update_attrs(obj, name)
+                if not isinstance(obj, h5py.Dataset):
+                    continue
+                h.update(f"#{name}:{obj.dtype.str}:{obj.shape}\n".encode())
+                if obj.shape == ():
+                    h.update(np.asarray(obj[()]).tobytes())
+                    continue
+                for i in range(0, obj.shape[0], block_rows):
+                    h.update(np.ascontiguousarray(obj[i:i + block_rows]).tobytes())
+    except OSError as exc:
+        raise PanoScanError(f"{path}: cannot read as a scene file ({_one_line(exc)})") from None
+    return h.hexdigest()

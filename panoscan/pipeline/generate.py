@@ -495,11 +495,17 @@ def _thresholds(sim: dict[str, Any]) -> tuple[float, float]:
 
 def scene_record(index: int, split: str, path: Path, sha: str, *, n_events: int, n_pos: int, traj: Any,
                  frames: int, panorama: str, thresholds: tuple[float, float]) -> dict[str, Any]:
-    """The manifest record of a complete scene file (what DATASET.md's statistics are made of)."""
+    """The manifest record of a complete scene file (what DATASET.md's statistics are made of).
+
+    ``sha256`` is the file's integrity check; ``content_sha256`` (:func:`panoscan.format.content_digest`)
+    its content without creation time, the same for an identical regenerated scene: results are keyed by it.
+    """
+    from panoscan.format import content_digest
     duration_us = int(traj.t_us[-1] - traj.t_us[0])
     return {
         "scene_id": scene_id(index), "index": int(index), "split": split, "status": "complete",
-        "file": f"scenes/{path.name}", "sha256": sha, "bytes": path.stat().st_size,
+        "file": f"scenes/{path.name}", "sha256": sha, "content_sha256": content_digest(path),
+        "bytes": path.stat().st_size,
         "events": int(n_events), "positive_fraction": n_pos / n_events if n_events else 0.0,
         "duration_us": duration_us, "frames": int(frames),
         "event_rate_hz": n_events / (duration_us * 1e-6) if duration_us else 0.0,
@@ -566,15 +572,44 @@ def _adopt(path: Path, cfg: GenerateConfig, index: int, known: dict[str, Any] | 
     return rec, ""
 
 
+#: ``kind`` of a capture dataset's manifest (panoscan.pipeline.capture.MANIFEST_KIND; not imported: capture
+#: imports this module's neighbours, and the string is part of the on-disk format).
+CAPTURE_KIND = "panoscan-capture"
+#: What a generate run puts into its folder before its first manifest.json (so a run stopped that early resumes).
+_OWN_ENTRIES = ("scenes", "splits")
+
+
+def _refuse_foreign_folder(out: Path) -> None:
+    """Raise unless ``out`` is missing, empty, or holds only what generate writes before its manifest."""
+    if not out.is_dir():
+        return
+    others = sorted(p.name for p in out.iterdir() if p.name not in _OWN_ENTRIES)
+    if others:
+        shown = ", ".join(others[:5]) + (f" and {len(others) - 5} more" if len(others) > 5 else "")
+        raise PanoScanError(f"--out {out} is not empty and not a PanoScan dataset (no manifest.json; holds "
+                            f"{shown}); give a new or empty folder")
+
+
 def _resumable_manifest(cfg: GenerateConfig, out: Path) -> dict[str, Any] | None:
     """The manifest of ``out`` to resume from (None: start anew); raises when ``out`` cannot take ``cfg``."""
     if out.exists() and not out.is_dir():
         raise PanoScanError(f"--out {out} is a file, not a dataset folder; give a folder (it is created if missing)")
     manifest = load_manifest(out)
     if manifest is None:
+        _refuse_foreign_folder(out)
         return None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("scenes", {}), dict):
+        raise PanoScanError(f"{out}/manifest.json is not a PanoScan dataset manifest (it holds a "
+                            f"{type(manifest).__name__}); give a new or empty --out")
+    kind = manifest.get("kind")
+    if kind == CAPTURE_KIND:
+        raise PanoScanError(f"{out} is a capture dataset (kind {CAPTURE_KIND!r}); generate does not write "
+                            f"simulated scenes into it: give a new or empty --out")
+    if kind != "panoscan-dataset":
+        raise PanoScanError(f"{out}/manifest.json is not a PanoScan dataset manifest (kind {kind!r}, expected "
+                            f"'panoscan-dataset'); give a new or empty --out")
     chash = config_hash(cfg)
-    complete = [r for r in manifest.get("scenes", {}).values() if r.get("status") == "complete"]
+    complete = [r for r in manifest.get("scenes", {}).values() if isinstance(r, dict) and r.get("status") == "complete"]
     if manifest.get("config_hash") != chash and complete:
         raise PanoScanError(
             f"{out} holds {len(complete)} scenes made with another config (hash {manifest.get('config_hash')}"

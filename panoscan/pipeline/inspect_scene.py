@@ -64,6 +64,24 @@ _COLORS = {"yaw": (200, 80, 30), "pitch": (40, 150, 40), "roll": (40, 40, 200),
            "all": (40, 40, 40), "positive": (40, 40, 200), "negative": (200, 80, 30)}
 
 
+def _plot_bands(t_s: np.ndarray, series: dict[str, np.ndarray], width: int, height: int,
+                unit: str = "deg") -> np.ndarray:
+    """One band per series, each on its own axis scaled to its data.
+
+    A small pitch next to a 180-degree yaw stays readable instead of a flat line on the yaw's scale.
+    """
+    import cv2
+
+    n = max(len(series), 1)
+    band = max((height - 30) // n, 40)
+    parts = []
+    for name, v in series.items():
+        part = _plot(t_s, {name: v}, width, band + 30, unit)
+        parts.append(part[:-30] if len(parts) < n - 1 else part)  # the time axis once, under the last band
+    img = np.concatenate(parts, axis=0)
+    return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA) if img.shape[0] > height else img
+
+
 def _plot(t_s: np.ndarray, series: dict[str, np.ndarray], width: int, height: int, unit: str = "deg") -> np.ndarray:
     import cv2
 
@@ -307,7 +325,7 @@ def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str
         from panoscan.trajectories import trajectory_angles
 
         ang = trajectory_angles(q)
-        panels.append(_label(_plot((t_us - t_us[0]) / 1e6, ang, width, 220), _trajectory_label(attrs)))
+        panels.append(_label(_plot_bands((t_us - t_us[0]) / 1e6, ang, width, 260), _trajectory_label(attrs)))
         names.append("trajectory")
     sheet = np.vstack([_pad_to(p, width) for p in panels])
     out.parent.mkdir(parents=True, exist_ok=True)

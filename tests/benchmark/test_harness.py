@@ -337,29 +337,44 @@ def test_failed_metric_is_scored_again_without_rerunning_the_method(data, tmp_pa
 
 # ------------------------------------------------------------------ dataset identity, incomplete datasets
 def test_results_of_another_dataset_of_the_same_name_are_not_reused(data, tmp_path):
-    """Two datasets named "tiny" with other scenes: the second is scored afresh, never mixed with the first."""
+    """Two datasets named "tiny" in two folders: each gets its own results folder, neither replaces the other."""
     other = make_tiny_dataset(tmp_path / "other" / "tiny", n_scenes=3, seed=8, real=(1,), val=(2,))
     out = tmp_path / "res"
     first = run_benchmark("gray", data, out_dir=out, metrics=FAST)
+    kept = {p.name: p.read_bytes() for p in first.method_dir.glob("*.json")}
     again = run_benchmark("gray", other, out_dir=out, metrics=FAST)
     fresh = run_benchmark("gray", other, out_dir=tmp_path / "fresh", metrics=FAST)
     s = again.summary
-    assert s["counts"]["skipped"] == 0 and s["counts"]["rescored"] == 0 and s["counts"]["ok"] == 2
-    assert s["replaced"] == ["tiny0000", "tiny0001"]
+    assert again.method_dir != first.method_dir and s["dataset"].startswith("tiny@") and first.summary["dataset"] == "tiny"
+    assert {p.name: p.read_bytes() for p in first.method_dir.glob("*.json")} == kept  # the first's results stand
+    assert s["counts"]["skipped"] == 0 and s["counts"]["ok"] == 2 and s["replaced"] == []
     assert s["aggregate"]["test-mae"]["mean"] == pytest.approx(fresh.summary["aggregate"]["test-mae"]["mean"])
     assert s["aggregate"]["test-mae"]["mean"] != pytest.approx(first.summary["aggregate"]["test-mae"]["mean"])
     manifest = _read(other / "manifest.json")
     rec = _read(again.method_dir / "tiny0000.json")
     assert rec["scene_sha256"] == manifest["scenes"]["tiny0000"]["sha256"]
-    assert rec["dataset_identity"]["data_dir"] == str(other.resolve()) and rec["schema_version"] == 3
-    assert s["per_scene"]["tiny0000"]["scene_sha256"] == rec["scene_sha256"]
-    # the leaderboard's stored ground truth is the new dataset's, not the first one's
-    gt_png = out / "tiny" / "_scenes" / "tiny0000" / "gt.png"
+    assert rec["dataset_identity"]["data_dir"] == str(other.resolve())
+    gt_png = out / s["dataset"] / "_scenes" / "tiny0000" / "gt.png"
     assert np.array_equal(read_png(gt_png), read_png(tmp_path / "fresh" / "tiny" / "_scenes" / "tiny0000" / "gt.png"))
-    # a summary never mixes the two: one scene of the first dataset again, the other is stale
-    back = run_benchmark("gray", data, out_dir=out, metrics=FAST, scene_ids=["tiny0001"])
-    assert back.summary["scenes"] == ["tiny0001"] and back.summary["stale"] == ["tiny0000"]
-    assert back.summary["replaced"] == ["tiny0001"]
+    # each dataset goes back to its own folder: the first is skipped, not rerun
+    back = run_benchmark("gray", data, out_dir=out, metrics=FAST)
+    assert back.method_dir == first.method_dir and back.summary["counts"]["skipped"] == 2
+    assert run_benchmark("gray", other, out_dir=out, metrics=FAST).summary["counts"]["skipped"] == 2
+
+
+def test_a_corrupt_scene_file_is_a_dataset_error_not_a_method_failure(data, tmp_path, capsys):
+    root = tmp_path / "cut" / "tiny"
+    shutil.copytree(data, root)
+    path = root / "scenes" / "tiny0001.h5"
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    out = tmp_path / "res"
+    r = run_benchmark("gray", root, out_dir=out, metrics=FAST)
+    s = r.summary
+    assert s["failures"] == [] and s["counts"]["error"] == 0 and s["counts"]["total"] == 1
+    assert list(s["dataset_corrupt"]) == ["tiny0001"] and "differs from manifest.json" in s["dataset_corrupt"]["tiny0001"]
+    assert not (r.method_dir / "tiny0001.json").exists()
+    assert main(["bench", "--method", "gray", "--data", str(root), "--out", str(out), "--metrics", *FAST]) == 0
+    assert "DATASET ERROR tiny0001" in capsys.readouterr().out
 
 
 def test_scene_checksums_without_manifest_checksums_are_computed_and_cached(tmp_path):
@@ -410,7 +425,8 @@ def test_incomplete_dataset_is_refused_unless_complete_only(data, tmp_path, caps
     m["scenes"]["tiny0000"]["status"] = "failed"
     (root / "manifest.json").write_text(json.dumps(m))
     assert main(["bench", "--method", "gray", "--data", str(root), "--out", str(out), "--metrics", *FAST]) == 1
-    assert "2 of the 2 chosen scenes" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "2 of the 2 chosen scenes" in err and "complete_only" not in err
 
 
 def test_cli_complete_only(data, tmp_path, capsys):
@@ -472,3 +488,65 @@ def test_help_examples_use_real_scene_ids():
         examples = mod.__doc__.split("Examples:", 1)[1].strip("\n").split("\n\n", 1)[0]
         ids = [i for group in re.findall(r"--scenes((?: \w+)+)", examples) for i in group.split()]
         assert ids and all(re.fullmatch(r"scene_\d{6}", i) for i in ids), (mod.__name__, ids)
+
+
+def test_a_perfect_reconstruction_has_psnr_inf_a_value_not_a_failure(data, tmp_path):
+    from benchmark.api import Reconstruction
+    from benchmark.results import stats, write_json
+    from benchmark.scoring import metric_specs, scene_info, score_reconstruction
+    from leaderboard.tables import _stats
+
+    metrics, _, _ = metric_specs(["psnr"])
+    path = data / "scenes" / "tiny0000.h5"
+    with SceneFile(path) as sf:
+        recon = Reconstruction(luma=np.asarray(sf.gt_luma, np.float32).copy(), mask=sf.gt_mask.astype(bool))
+        values, errors = score_reconstruction(recon, sf, scene_info("tiny0000", path), metrics, "none", True)
+    assert errors == {} and values["psnr"] == "inf"
+    write_json(tmp_path / "r.json", {"metrics": values})  # JSON-able (no bare inf)
+    assert float(_read(tmp_path / "r.json")["metrics"]["psnr"]) == float("inf")
+    agg = stats([float("inf"), 20.0, 30.0])
+    assert agg["mean"] == 25.0 and agg["n"] == 3 and agg["n_inf"] == 1 and agg["max"] == "inf"
+    assert stats([float("inf")])["mean"] == "inf"
+    assert _stats([float("inf"), 20.0, 30.0]) == (25.0, 5.0) and _stats([float("inf")])[0] == float("inf")
+
+
+def test_an_identical_regenerated_dataset_keeps_its_results(tmp_path, monkeypatch):
+    """Scene files differ in bytes (creation time) but not in content: bench skips, it does not rerun."""
+    from panoscan.format import content_digest, file_sha256
+
+    root = tmp_path / "d" / "tiny"
+
+    def make(epoch: str) -> dict[str, str]:
+        monkeypatch.setenv("SOURCE_DATE_EPOCH", epoch)
+        shutil.rmtree(root, ignore_errors=True)
+        make_tiny_dataset(root, n_scenes=2, seed=5)
+        m = _read(root / "manifest.json")
+        for sid, rec in m["scenes"].items():
+            rec["content_sha256"] = content_digest(root / "scenes" / f"{sid}.h5")
+        (root / "manifest.json").write_text(json.dumps(m))
+        return {sid: file_sha256(root / "scenes" / f"{sid}.h5") for sid in m["scenes"]}
+
+    first_sha = make("1000000000")
+    out = tmp_path / "res"
+    first = run_benchmark("gray", root, out_dir=out, metrics=FAST)
+    assert first.summary["counts"]["ok"] >= 1
+    again_sha = make("1700000000")
+    assert all(first_sha[s] != again_sha[s] for s in first_sha)  # the bytes changed (creation time) ...
+    again = run_benchmark("gray", root, out_dir=out, metrics=FAST)
+    s = again.summary  # ... the content did not: nothing is run again, nothing replaced
+    assert s["replaced"] == [] and s["counts"]["skipped"] == first.summary["counts"]["ok"] and s["stale"] == []
+    rec = _read(first.method_dir / f"{first.summary['scenes'][0]}.json")
+    assert rec["scene_content_sha256"] == _read(root / "manifest.json")["scenes"][rec["scene_id"]]["content_sha256"]
+
+
+def test_the_stored_event_image_is_net_polarity_not_the_accumulate_picture(data, tmp_path):
+    """events.png beside the leaderboard's ground truth is signed (mid-grey = no change), unlike accumulate's counts."""
+    from benchmark.scoring import save_scene_images, scene_info
+
+    path = data / "scenes" / "tiny0000.h5"
+    info = scene_info("tiny0000", path, "x" * 64)
+    with SceneFile(path) as sf:
+        save_scene_images(tmp_path / "s", sf, info)
+    ev = read_png(tmp_path / "s" / "events.png").astype(int)
+    assert _read(tmp_path / "s" / "scene.json")["events"] == "signed"
+    assert np.median(ev) in (127, 128) and ev.min() < 100 and ev.max() > 156  # grey background, both signs

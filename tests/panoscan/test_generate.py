@@ -88,6 +88,14 @@ def test_tiny_generate_validates_and_has_the_layout(tiny_dataset, capsys):
     assert not list((out / "scenes").glob("*.partial*"))
 
 
+def test_manifest_records_each_scenes_content_digest(tiny_dataset):
+    from panoscan.format import content_digest
+
+    m = json.loads((tiny_dataset / "manifest.json").read_text())
+    rec = m["scenes"][scene_id(0)]
+    assert rec["content_sha256"] == content_digest(tiny_dataset / rec["file"]) != rec["sha256"]
+
+
 def test_split_membership_matches_split_files(tiny_dataset):
     out = tiny_dataset
     cfg = preset_config("tiny")
@@ -145,7 +153,11 @@ def test_changed_scene_is_redone_not_recertified(tmp_path, capsys):
     got = json.loads(cap.out)
     assert got["done"] == 1 and got["skipped"] == 1 and list(got["redone"]) == [scene_id(1)]
     rec = json.loads((out / "manifest.json").read_text())["scenes"][scene_id(1)]
-    assert rec["sha256"] == want["sha256"] == hashlib.sha256(victim.read_bytes()).hexdigest()
+    from panoscan.format import content_digest
+
+    # the same content (the file's bytes differ only by its creation time unless SOURCE_DATE_EPOCH is set)
+    assert rec["sha256"] == hashlib.sha256(victim.read_bytes()).hexdigest()
+    assert rec["content_sha256"] == want["content_sha256"] == content_digest(victim)
     assert "adopted" not in rec
     assert main(["validate", str(out)]) == 0
 
@@ -648,3 +660,76 @@ def test_a_lost_keyboard_interrupt_is_raised_again():
             assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+@pytest.mark.parametrize("content", [
+    {"manifest.json": '{"name": "my notes"}'},
+    {"manifest.json": "[1, 2, 3]"},
+    {"DATASET.md": "# my own dataset card\n"},
+    {"notes.txt": "mine"},
+    {"manifest.json": '{"kind": "panoscan-capture", "scenes": {}}'},
+])
+def test_a_folder_that_is_not_a_dataset_of_generate_is_refused_untouched(tmp_path, capsys, content):
+    out = tmp_path / "ds"
+    out.mkdir()
+    for name, text in content.items():
+        (out / name).write_text(text)
+    assert main(["generate", "--out", str(out), "--preset", "tiny", "--n", "1", "--quiet"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert ("capture dataset" in err) if "capture" in str(content) else ("not a PanoScan dataset" in err
+                                                                          or "not empty" in err), err
+    assert "generating" not in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == sorted(content)  # nothing written, nothing replaced
+    for name, text in content.items():
+        assert (out / name).read_text() == text
+
+
+def _cli_config(*argv: str):
+    from panoscan.cli import build_parser
+    from panoscan.cli.generate import _config
+
+    args = build_parser().parse_args(["generate", "--out", "unused", *argv])
+    return _config(args), args
+
+
+def test_skip_bad_is_a_generate_option(capsys):
+    cfg, _ = _cli_config("--preset", "tiny", "--source", "folder:/nowhere", "--skip-bad")
+    assert cfg.source_config.get("skip_bad") is True
+    assert _cli_config("--preset", "tiny")[0].source_config.get("skip_bad") is None
+    with pytest.raises(SystemExit):
+        main(["generate", "--help"])
+    assert "--skip-bad" in capsys.readouterr().out
+
+
+def test_n_below_the_presets_test_count_scales_the_test_split():
+    cfg, args = _cli_config("--preset", "quick", "--n", "1")
+    assert (cfg.n, cfg.n_test) == (1, 1) and "scaled" in args.test_note
+    cfg, _ = _cli_config("--preset", "paper", "--n", "10")
+    assert (cfg.n, cfg.n_test) == (10, 1)
+    big = preset_config("quick")
+    assert _cli_config("--preset", "quick", "--n", "20")[0].n_test == big.n_test  # a larger --n keeps it
+    with pytest.raises(Exception, match="--test must be in"):  # an explicit --test is never changed
+        _cli_config("--preset", "quick", "--n", "1", "--test", "2")
+
+
+def test_inspect_prints_the_sheets_coverage_and_no_empty_frame_count(tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "sheet.png"
+    assert main(["inspect", str(tiny_dataset / "scenes" / f"{scene_id(0)}.h5"), "--out", str(out), "--json"]) == 0
+    facts = json.loads(capsys.readouterr().out)
+    assert main(["inspect", str(tiny_dataset / "scenes" / f"{scene_id(0)}.h5"), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"coverage {100 * facts['coverage_sphere']:.1f} % of the sphere" in text, text
+    assert facts["frames_shown"] > 0 or "frames shown" not in text
+
+
+def test_trajectory_plot_gives_each_angle_its_own_axis():
+    from panoscan.pipeline.inspect_scene import _COLORS, _plot_bands
+
+    t = np.linspace(0.0, 1.0, 500)
+    img = _plot_bands(t, {"yaw": np.linspace(0, 180, 500), "pitch": 0.5 * np.sin(6 * t),
+                          "roll": 0.1 * np.cos(4 * t)}, 400, 260)
+    for name in ("pitch", "roll"):
+        near = np.abs(img.astype(int) - np.array(_COLORS[name])).sum(axis=2) < 90
+        rows = np.flatnonzero(near[:, 320:].any(axis=1))  # right of the series' labels: the curve only
+        assert rows.size and rows.max() - rows.min() > 8, (name, rows)  # drawn over its band, not a flat line
