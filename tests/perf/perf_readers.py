@@ -108,13 +108,17 @@ def main() -> int:
     ap.add_argument("--child", nargs=2, metavar=("STAGE", "PATH"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
+        if a.child[0] == "synth":
+            synthesize(a.child[1], a.events)
+            return 0
         print(json.dumps(child(a.child[0], a.child[1], a.dir)))
         return 0
     os.makedirs(a.dir, exist_ok=True)
     path = os.path.join(a.dir, f"synthetic_{a.events}.raw")
-    if not os.path.exists(path):
-        t = time.perf_counter()
-        synthesize(path + ".tmp", a.events)
+    if not os.path.exists(path):  # in a child: Linux carries ru_maxrss across fork + exec, so the stages'
+        t = time.perf_counter()       # children must come from a small parent
+        subprocess.run([sys.executable, __file__, "--events", str(a.events), "--child", "synth", path + ".tmp"],
+                       check=True)
         os.replace(path + ".tmp", path)
         print(f"wrote {path}: {os.path.getsize(path) / 2**20:.0f} MiB in {time.perf_counter() - t:.1f} s", flush=True)
     rows = []
