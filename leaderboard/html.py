@@ -27,7 +27,7 @@ import numpy as np
 
 from leaderboard.results import Run
 from leaderboard.tables import Cell, Table, _header_text, _num, build_tables
-from panoscan.dataset import open_dataset, scene_checksums
+from panoscan.dataset import open_dataset, read_json, scene_checksums
 from panoscan.errors import PanoScanError, UnknownNameError, did_you_mean
 from panoscan.provenance import short_hash
 
@@ -36,9 +36,10 @@ __all__ = ["render_html", "choose_crop", "check_scenes", "check_data_dir", "DEFA
 DEFAULT_GRID_SCENES = 3
 
 _CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2em;color:#222;max-width:1400px}
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:1.5em;color:#222}
 h1{font-size:1.5em}h2{font-size:1.25em;margin-top:2em}h3{font-size:1.05em;margin-top:1.5em}
-table.lb{border-collapse:collapse;margin:.5em 0;font-size:.92em}
+table.lb{border-collapse:collapse;margin:.5em 0;font-size:.92em;max-width:100%}
+table.lb thead th{white-space:normal}
 table.lb th,table.lb td{padding:.3em .7em;border-bottom:1px solid #ddd;text-align:right;white-space:nowrap}
 table.lb th:first-child,table.lb td:first-child{text-align:left}
 table.lb thead th{border-bottom:2px solid #444;cursor:pointer;user-select:none}
@@ -46,13 +47,14 @@ table.lb thead th[aria-sort=ascending]::after{content:" \\25B2"}
 table.lb thead th[aria-sort=descending]::after{content:" \\25BC"}
 td.best{font-weight:bold;background:#eef6ee}
 ul.notes{font-size:.85em;color:#555}
-table.grid{border-collapse:collapse}table.grid td{vertical-align:top;padding:4px}
+table.grid{border-collapse:collapse;table-layout:fixed;width:100%}table.grid td{vertical-align:top;padding:3px}
+table.grid th:first-child,table.grid td:first-child{width:6em;overflow-wrap:anywhere}
 .scroll{overflow-x:auto}
-figure{margin:0;width:300px}figure img{display:block;width:100%;image-rendering:pixelated}
-figure img.crop{margin-top:3px;width:50%}
+figure{margin:0;width:100%;max-width:480px}figure img{display:block;width:100%;image-rendering:pixelated}
+figure img.crop{margin-top:3px}
 figcaption{font-size:.78em;color:#444;text-align:center;white-space:normal}
 .meta{font-size:.8em;color:#666}
-div.ph{width:300px;height:150px;display:flex;align-items:center;justify-content:center;background:#f4f4f4;
+div.ph{width:100%;max-width:480px;aspect-ratio:2/1;display:flex;align-items:center;justify-content:center;background:#f4f4f4;
 color:#a33;border:1px dashed #caa;font-size:.9em}
 """
 
@@ -282,12 +284,13 @@ def _grid_html(runs: list[Run], scenes: list[str] | None, data_dir: Path | None,
         chosen = order[:n_default]
     if not chosen:
         return f"<p class=\"meta\">No reconstructions stored for the qualitative grid of {html.escape(ds)}.</p>"
-    head = "<tr><th>scene</th><th>ground truth</th><th>event image</th>" + "".join(
+    head = "<tr><th>scene</th><th>ground truth</th><th>events</th>" + "".join(
         f"<th>{html.escape(r.label)}{' &dagger;' if r.uses_gt_poses else ''}</th>" for r in runs) + "</tr>"
     rows = []
     for sid in chosen:
         gt, gt_mask = _gt_image(runs, sid, data_dir)
         events = _read_png(runs[0].scenes_dir / sid / "events.png")
+        signed = (read_json(runs[0].scenes_dir / sid / "scene.json") or {}).get("events") == "signed"
         recons = [_read_png(r.image(sid)) for r in runs]
         ref = gt if gt is not None else events if events is not None else next(
             (x for x in recons if x is not None), None)
@@ -295,9 +298,11 @@ def _grid_html(runs: list[Run], scenes: list[str] | None, data_dir: Path | None,
         if ref is None:
             rows.append("<tr>" + cells[0] + "<td colspan=\"99\">no images</td></tr>")
             continue
-        valid = gt_mask if gt_mask is not None else (events > 0) if events is not None else None
+        no_event = 128 if signed else 0  # a signed map is mid-grey where nothing happened
+        valid = gt_mask if gt_mask is not None else (np.abs(events.astype(np.int16) - no_event) > 1) \
+            if events is not None else None
         crop = choose_crop(ref.astype(np.float64) / 255.0, valid)
-        for k, (img, cap, cls) in enumerate([(gt, "ground truth", "gt"), (events, "accumulated events", "events")]
+        for k, (img, cap, cls) in enumerate([(gt, "ground truth", "gt"), (events, "net polarity (signed events)" if signed else "accumulated events", "events")]
                                             + [(img, f"{r.label}: {_caption(r, sid)}", "method")
                                                for r, img in zip(runs, recons)]):
             if cls == "method" and img is None:

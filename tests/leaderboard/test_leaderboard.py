@@ -537,3 +537,38 @@ def test_dagger_note_says_when_the_stored_poses_are_imu_estimates(results):
     note = poses_note(load_runs([results]))
     assert "IMU-derived estimates (real captures), not ground truth" in note
     assert note in render(load_runs([results]), "md")
+
+
+_MEASURE = """<script>(function(){
+  var vw = document.documentElement.clientWidth, wide = [];
+  document.querySelectorAll('table, .scroll, ul.notes').forEach(function(el){
+    var r = el.getBoundingClientRect();
+    if (r.right > vw + 1 || el.scrollWidth > el.clientWidth + 1)
+      wide.push((el.id || el.className || el.tagName) + ':' + Math.round(r.right) + '/' + el.scrollWidth);
+  });
+  document.body.setAttribute('data-vw', String(vw));
+  document.body.setAttribute('data-wide', wide.join(' ') || 'none');
+})();</script>"""
+
+
+def test_html_page_fits_a_1280px_window(results, tmp_path):
+    """No table, grid or note is wider than the viewport (nothing scrolls sideways or is cut)."""
+    runs = load_runs([results])
+    page = render_html(runs, scenes=["s1", "s3"])
+    out = tmp_path / "lb.html"
+    out.write_text(page.replace("</body>", _MEASURE + "</body>"), encoding="utf-8")
+    proc = subprocess.run([_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}",
+                           "--window-size=1280,900", "--dump-dom", out.as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    m = re.search(r'data-vw="(\d+)"[^>]*data-wide="([^"]*)"', proc.stdout)
+    assert m, proc.stderr[-2000:]
+    assert 1200 <= int(m.group(1)) <= 1280 and m.group(2) == "none", m.group(2)
+
+
+def test_timing_cells_print_three_significant_digits():
+    from leaderboard.tables import Cell, _clip, _num
+
+    assert _num(Cell(value=0.000182, std=5.1e-06, decimals=None), " ± ") == "0.000182 ± 0.000005"
+    assert _num(Cell(value=12.345, std=0.678, decimals=None), " ± ") == "12.3 ± 0.7"
+    assert _num(Cell(value=1234.0, std=51.2, decimals=None), " ± ") == "1234 ± 51"
+    assert _clip("the dagger marks the methods that read ground-truth poses", 30) == "the dagger marks the methods…"
