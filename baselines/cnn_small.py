@@ -278,6 +278,10 @@ class CNNSmall(Method):
         """The checkpoint file the configuration names."""
         return resolve_checkpoint(self.config.checkpoint)
 
+    def checkpoint_file(self) -> Path:
+        """The checkpoint whose sha256 enters the run key (``builtin:NAME`` resolved; a missing one is an error)."""
+        return self.checkpoint_path()
+
     def setup(self) -> None:
         """Load the checkpoint (safetensors, never unpickled) and build the network it describes."""
         import torch

@@ -319,6 +319,9 @@ class Method(Plugin):
     uses_gt_poses: ClassVar[bool] = False
     Config: ClassVar[type] = EmptyConfig
     version: ClassVar[str] = "1"
+    #: The Config field that names a weight file, when the Config has it: the file's sha256, not the value,
+    #: enters the run key, and results and the leaderboard show its short hash and training dataset.
+    checkpoint_field: ClassVar[str] = "checkpoint"
 
     def __init__(self, config: Any = None) -> None:
         cfg_cls = type(self).Config
@@ -344,10 +347,34 @@ class Method(Plugin):
         return timer(name, self.stage_timings)
 
     def describe(self) -> dict[str, Any]:
-        """JSON-able identity of the method and its configuration (stored in every result)."""
-        return {"name": self.display_name, "class": f"{type(self).__module__}:{type(self).__qualname__}",
-                "version": str(self.version), "requires": list(self.requires),
-                "uses_gt_poses": bool(self.uses_gt_poses), "config": to_dict(self.config)}
+        """JSON-able identity of the method and its configuration (stored in every result).
+
+        When :meth:`checkpoint_file` names a file, ``checkpoint`` (its identity:
+        :func:`benchmark.training.checkpoints.checkpoint_identity`) and ``checkpoint_sha256`` are added.
+        """
+        out = {"name": self.display_name, "class": f"{type(self).__module__}:{type(self).__qualname__}",
+               "version": str(self.version), "requires": list(self.requires),
+               "uses_gt_poses": bool(self.uses_gt_poses), "config": to_dict(self.config)}
+        path = self.checkpoint_file()
+        if path is not None:
+            from benchmark.training.checkpoints import checkpoint_identity
+
+            ident = checkpoint_identity(path, self.checkpoint_field)
+            out.update(checkpoint=ident, checkpoint_sha256=ident["sha256"])
+        return out
+
+    def checkpoint_file(self) -> Path | None:
+        """The weight file the Config's :attr:`checkpoint_field` names; None without such a field or file.
+
+        The default reads the value as a path (``~`` expanded). A method whose values name files
+        indirectly (``builtin:NAME``, "" for a committed default) overrides this to resolve them; a value
+        that names no file gives None here (the method's :meth:`setup` reports it).
+        """
+        value = getattr(self.config, self.checkpoint_field, None) if self.checkpoint_field else None
+        if not isinstance(value, str) or not value:
+            return None
+        path = Path(value).expanduser()
+        return path if path.is_file() else None
 
     def setup(self) -> None:
         """Optional: one-off preparation before :meth:`reconstruct` (not part of the end-to-end time)."""

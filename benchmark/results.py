@@ -31,7 +31,12 @@ def _key(fields: dict[str, Any]) -> str:
 
 
 def _method_fields(method: dict[str, Any]) -> dict[str, Any]:
-    return {"method": method["name"], "version": method["version"], "config": method["config"]}
+    """Name, version and config; a checkpoint field enters by its file's sha256 (``Method.describe``), not its path."""
+    config = method["config"]
+    ck = method.get("checkpoint")
+    if isinstance(ck, dict) and ck.get("sha256") and isinstance(config, dict) and ck.get("field") in config:
+        config = {**config, ck["field"]: f"sha256:{ck['sha256']}"}
+    return {"method": method["name"], "version": method["version"], "config": config}
 
 
 def run_key(method: dict[str, Any], alignment: str, specs: Mapping[str, Mapping[str, Any]],

@@ -34,7 +34,7 @@ from panoscan.errors import PanoScanError
 from panoscan.provenance import short_hash
 
 __all__ = ["Cell", "Column", "Table", "metric_table", "timing_table", "build_tables", "per_scene_rows",
-           "group_split", "missing_from_dataset", "is_partial", "poses_note",
+           "group_split", "missing_from_dataset", "is_partial", "poses_note", "checkpoint_note",
            "to_markdown", "to_latex", "to_csv", "per_scene_csv", "FORMATS", "KIND_TITLES",
            "provenance_line"]
 
@@ -386,9 +386,31 @@ def gauge_note(runs: list[Run]) -> str | None:
     return "; ".join(notes) or None
 
 
+def checkpoint_note(runs: list[Run]) -> str | None:
+    """The weights of the runs whose method configuration names a checkpoint: short sha256, training dataset.
+
+    From the method record's ``checkpoint`` (``Method.describe``): ``cnn-small: checkpoint 1a2b3c4d5e6f
+    (final.safetensors, epoch 9, trained on cnn_quick: 6 train / 2 val scenes)``.
+    """
+    parts = []
+    for r in runs:
+        ck = r.method.get("checkpoint")
+        if not isinstance(ck, dict) or not ck.get("sha256"):
+            continue
+        bits = [str(ck.get("file") or "?")] + ([f"epoch {ck['epoch']}"] if ck.get("epoch") is not None else [])
+        ds = ck.get("dataset") if isinstance(ck.get("dataset"), dict) else {}
+        if ds.get("name"):
+            sizes = ds.get("split_sizes") if isinstance(ds.get("split_sizes"), dict) else {}
+            n = " / ".join(f"{sizes[k]} {k}" for k in ("train", "val") if k in sizes)
+            bits.append(f"trained on {ds['name']}" + (f": {n} scenes" if n else "")
+                        + (f", manifest {short_hash(ds['manifest_sha256'])}" if ds.get("manifest_sha256") else ""))
+        parts.append(f"{r.label}: checkpoint {short_hash(ck['sha256'])} ({', '.join(bits)})")
+    return ("weights (sha256 of the checkpoint file, part of the run key): " + "; ".join(parts)) if parts else None
+
+
 def _run_notes(runs: list[Run], split_ids: list[str]) -> list[str]:
-    """The notes every table of a group carries: the dagger, gauge alignment, partial runs, missing scenes."""
-    notes = [n for n in (poses_note(runs), gauge_note(runs)) if n]
+    """The notes every table of a group carries: the dagger, gauge alignment, checkpoints, partial runs, missing."""
+    notes = [n for n in (poses_note(runs), gauge_note(runs), checkpoint_note(runs)) if n]
     notes += _partial_note(runs, split_ids)
     gone = missing_from_dataset(runs)
     if gone:

@@ -27,8 +27,8 @@ from typing import Any
 
 from panoscan.errors import MissingDependencyError, PanoScanError
 
-__all__ = ["save_checkpoint", "load_checkpoint", "load_sidecar", "sidecar_path", "file_sha256", "short_sha",
-           "save_training_state", "load_training_state", "FORMAT", "CheckpointError"]
+__all__ = ["save_checkpoint", "load_checkpoint", "load_sidecar", "checkpoint_identity", "sidecar_path",
+           "file_sha256", "short_sha", "save_training_state", "load_training_state", "FORMAT", "CheckpointError"]
 
 #: The sidecar's ``format`` field.
 FORMAT = "panoscan-checkpoint/1"
@@ -144,6 +144,39 @@ def load_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:
         return json.loads(side.read_text())
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{side}: not valid JSON ({exc})") from None
+
+
+_identities: dict[tuple[str, int, int], dict[str, Any]] = {}
+
+
+def checkpoint_identity(path: str | os.PathLike[str], field: str = "checkpoint") -> dict[str, Any]:
+    """What results and the leaderboard record of a weight file a method's configuration names.
+
+    Any file works (a PanoScan checkpoint or, e.g., an official ``.pth``): ``sha256`` (of the file's bytes,
+    the run key's identity of the weights), ``short`` (:func:`short_sha`), ``file`` (its name), ``field``
+    (the Config field naming it). With a readable PanoScan sidecar also ``method``, ``config_name``,
+    ``epoch``, ``val`` and ``dataset`` (the training dataset's name, manifest sha256 and split sizes).
+    Hashes are remembered per path, size and modification time within the process.
+    """
+    p = Path(path).expanduser()
+    st = p.stat()
+    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _identities:
+        sha = file_sha256(p)
+        ident: dict[str, Any] = {"field": field, "sha256": sha, "short": short_sha(sha), "file": p.name}
+        side = sidecar_path(p)
+        try:
+            meta = json.loads(side.read_text()) if side.is_file() else None
+        except (OSError, json.JSONDecodeError):
+            meta = None
+        if isinstance(meta, dict) and meta.get("sha256") in (None, sha):
+            ds = meta.get("dataset") if isinstance(meta.get("dataset"), dict) else {}
+            ident.update({"method": meta.get("method"), "config_name": meta.get("config_name"),
+                          "epoch": meta.get("epoch"), "val": meta.get("val"),
+                          "dataset": {k: ds.get(k) for k in ("name", "manifest_sha256", "config_hash",
+                                                             "split_sizes")}})
+        _identities[key] = ident
+    return {**_identities[key], "field": field}
 
 
 def load_checkpoint(path: str | os.PathLike[str], *, verify: bool = True,
