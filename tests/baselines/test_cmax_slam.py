@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from baselines.cmax_slam import backend, frontend, kernels, smt, spline
-from baselines.cmax_slam.method import CMaxSLAMConfig, CMaxSLAMSMTConfig, packet_size
+from baselines.cmax_slam.method import (
+    CMaxSLAMConfig,
+    CMaxSLAMSMTConfig,
+    frontend_margin,
+    packet_size,
+    still_span_s,
+    support_mask,
+)
 from panoscan.errors import PanoScanError
 from panoscan.geometry import quat_angle, quat_multiply, quat_normalize, rotvec_to_quat
 
@@ -205,6 +212,31 @@ def test_configs_validate():
         CMaxSLAMSMTConfig(contrast=0)
     assert packet_size(240, 180, 0.25) == 10800 and packet_size(10, 10, 0.25) == 200
     assert math.isclose(CMaxSLAMSMTConfig().contrast, 0.2)
+
+
+def test_still_rule_is_relative_to_the_event_rate():
+    # dense scan (quick preset: 1.3 M ev/s, 21.6 k-event packets span 17 ms): 10 x 17 ms
+    assert math.isclose(still_span_s(21_600, 13_000_000, 10.0, 0.01, 10.0), 10 * 21_600 / 1.3e6)
+    # a packet spanning less than dt at the mean rate keeps the original's 10 dt
+    assert math.isclose(still_span_s(5_000, 13_000_000, 10.0, 0.01, 10.0), 0.1)
+    # the 64 x 48 test scene (8.3 k ev/s): 1536-event packets span 0.18 s; the original's 0.1 s called all still
+    assert still_span_s(1536, 8348, 0.95, 0.01, 10.0) > 1.5
+    assert frontend_margin(64, 48, -1) == 6 and frontend_margin(240, 180, -1) == 23 and frontend_margin(240, 180, 0) == 0
+    with pytest.raises(PanoScanError, match="frontend_margin"):
+        CMaxSLAMConfig(frontend_margin=-2)
+
+
+def testsupport_mask_grows_converged_pixels_inside_the_coverage():
+    from panoscan.geometry import Camera
+
+    cam = Camera.pinhole(64, 48, 60.0)
+    conv = np.zeros((64, 128), bool)
+    conv[32, 64] = True  # straight ahead (phi = 0, theta = 0)
+    conv[32, 0] = True  # behind the camera: outside its coverage
+    q = np.array([[1.0, 0.0, 0.0, 0.0]])
+    m = support_mask(conv, cam, q, 2)
+    assert m[32, 64] and m[30, 64] and m[32, 66] and not m[29, 64]
+    assert not m[32, 0] and not m[32, 127]  # dilated across the seam, then cut by the coverage
 
 
 def test_event_budget_refuses_before_work(tmp_path):
