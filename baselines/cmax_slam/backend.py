@@ -203,7 +203,7 @@ def run_backend(t_us: np.ndarray, bearings: np.ndarray, fe_t_us: np.ndarray, fe_
         min_rate: windows with fewer than ``min_rate * window_s`` events are not refined (camera still).
         max_update_times: a global-map pixel stops accumulating after this many field-of-view checks.
         refine: False keeps the integrated front-end trajectory (the map is still built).
-        deadline: ``time.monotonic()`` value after which a :class:`PanoScanError` is raised.
+        deadline: ``time.process_time()`` value (CPU seconds of the process) after which a :class:`PanoScanError` is raised.
     """
     if stride_s <= 0 or window_s < stride_s:
         raise PanoScanError(f"cmax-slam: need 0 < stride_s <= window_s, got {stride_s}, {window_s}")
@@ -238,7 +238,7 @@ def run_backend(t_us: np.ndarray, bearings: np.ndarray, fe_t_us: np.ndarray, fe_
         if t_beg > t_end:
             break
         t_win_end = t_beg + window_s
-        if deadline is not None and time.monotonic() > deadline:
+        if deadline is not None and time.process_time() > deadline:
             raise PanoScanError(f"cmax-slam: time budget exceeded in the back-end (window {k})")
         # controls touched by the window: initialise the new ones from the front-end's increments
         last_c = min(n_ctrl - 1, int(np.searchsorted(c_times, min(t_win_end, t_end), side="right")) + degree)

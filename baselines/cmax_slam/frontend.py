@@ -152,7 +152,7 @@ def run_frontend(t_us: np.ndarray, bearings: np.ndarray, K: np.ndarray, shape: t
         margin: pixels added on every side of the IWE, so events warped just outside the sensor still vote
             (without it the variance favours keeping the border events in: a bias toward small omega on
             small sensors).
-        deadline: ``time.monotonic()`` value after which a :class:`PanoScanError` is raised.
+        deadline: ``time.process_time()`` value (CPU seconds of the process) after which a :class:`PanoScanError` is raised.
     """
     t_ref, lo, hi = packet_schedule(np.asarray(t_us), n_events, dt_s)
     if margin < 0:
@@ -168,7 +168,7 @@ def run_frontend(t_us: np.ndarray, bearings: np.ndarray, K: np.ndarray, shape: t
     evals = 0
     warped = 0
     for k in range(len(t_ref)):
-        if deadline is not None and time.monotonic() > deadline:
+        if deadline is not None and time.process_time() > deadline:
             raise PanoScanError(f"cmax-slam: time budget exceeded in the front-end (packet {k} of {len(t_ref)})")
         a, z = int(lo[k]), int(hi[k])
         if z - a < 2 or (t_us[z - 1] - t_us[a]) * 1e-6 > max_span_factor * dt_s:

@@ -7,7 +7,8 @@ IWE for ``cmax-slam``; the per-pixel EKF for ``cmax-slam-smt``, :mod:`.smt`) and
 (first pose the identity, sampled at ``trajectory_rate_hz``) and its image in that frame.
 
 Budgets: a scene with more than ``max_events`` events is refused before any work, and a run that passes
-``time_budget_s`` raises (a killed run keeps nothing). The defaults finish a quick-preset scene
+``time_budget_s`` CPU seconds of its process (``time.process_time``: on a shared machine wall time measures
+the neighbours; the harness's ``--timeout`` is the wall-clock limit) raises (a killed run keeps nothing). The defaults finish a quick-preset scene
 (davis240, ~12 M events) well inside 5 minutes on 2 cores.
 """
 
@@ -102,7 +103,7 @@ class CMaxSLAMConfig:
         refine: False skips the back-end's refinement (integrated front-end only; an ablation).
         trajectory_rate_hz: rate of the returned trajectory's samples.
         max_events: refuse scenes with more events (the event budget).
-        time_budget_s: raise when the run takes longer (the time budget; nothing is kept).
+        time_budget_s: raise when the run has used more CPU seconds (the time budget; nothing is kept).
         iwe_percentile: (``cmax-slam``) percentile of the panoramic IWE's non-zero pixels mapped to white.
     """
 
@@ -216,7 +217,7 @@ class _Tracker:
 
     def __init__(self, method: Method, cfg: CMaxSLAMConfig, scene: Scene) -> None:
         self.method, self.cfg, self.scene = method, cfg, scene
-        self.deadline = time.monotonic() + cfg.time_budget_s
+        self.deadline = time.process_time() + cfg.time_budget_s
         n = scene.num_events
         if n > cfg.max_events:
             raise PanoScanError(f"{method.display_name}: scene {scene.scene_id!r} has {n} events, over the event "
@@ -225,7 +226,7 @@ class _Tracker:
             raise PanoScanError(f"{method.display_name}: scene {scene.scene_id!r} has {n} events, too few to track")
 
     def check_time(self, where: str) -> None:
-        if time.monotonic() > self.deadline:
+        if time.process_time() > self.deadline:
             raise PanoScanError(f"{self.method.display_name}: time budget time_budget_s={self.cfg.time_budget_s} "
                                 f"exceeded ({where})")
 

@@ -50,7 +50,7 @@ def main() -> None:
     from baselines.cmax_slam import kernels, smt
     from baselines.cmax_slam.backend import run_backend
     from baselines.cmax_slam.frontend import run_frontend
-    from baselines.cmax_slam.method import packet_size
+    from baselines.cmax_slam.method import frontend_margin, packet_size
 
     rate = 1.3e6  # the quick preset's event rate
     sizes = [100_000, 200_000, 400_000] if args.quick else [250_000, 500_000, 1_000_000, 2_000_000]
@@ -61,15 +61,17 @@ def main() -> None:
     fp = np.ascontiguousarray(b[::50])
     run_backend(t, b, fe.t_us, fe.omega, fp, (128, 256))
 
+    margin = frontend_margin(240, 180, -1)  # the plugin's default (23 px)
     rows = []
     for n in sizes:
         t, b, K = _scan(n, n / rate)
-        cfe, fe = _cpu(lambda: run_frontend(t, b, K, (180, 240), n_events=packet_size(240, 180, 0.5)))
+        cfe, fe = _cpu(lambda: run_frontend(t, b, K, (180, 240), n_events=packet_size(240, 180, 0.5),
+                                            margin=margin))
         cbe, _ = _cpu(lambda: run_backend(t, b, fe.t_us, fe.omega, fp, (512, 1024)))
         rows.append(("events", n, {"front_end": cfe, "back_end": cbe}, n / cfe))
     for h in heights:
         t, b, K = _scan(sizes[0], sizes[0] / rate)
-        fe = run_frontend(t, b, K, (180, 240), n_events=packet_size(240, 180, 0.5))
+        fe = run_frontend(t, b, K, (180, 240), n_events=packet_size(240, 180, 0.5), margin=margin)
         cbe, _ = _cpu(lambda: run_backend(t, b, fe.t_us, fe.omega, fp, (h, 2 * h)))
         rng = np.random.default_rng(1)
         gu, gv = rng.normal(size=(h, 2 * h)), rng.normal(size=(h, 2 * h))
