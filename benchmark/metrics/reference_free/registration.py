@@ -43,22 +43,10 @@ def _shift_mask_u(m: np.ndarray, s: float) -> np.ndarray:
 
 
 def _rotate_pano(I: np.ndarray, R0: np.ndarray, order: int) -> np.ndarray:
-    """I'(d) = I(R0^T d): the panorama rotated by R0 (spline resampling, wrapping in u)."""
-    from scipy.ndimage import map_coordinates
+    """I'(d) = I(R0^T d): :func:`panoscan.geometry.rotate_pano` (spline resampling, wrapping in u)."""
+    from panoscan.geometry import rotate_pano
 
-    H, W = I.shape
-    theta = ((np.arange(H) + 0.5) / H - 0.5) * math.pi
-    phi = ((np.arange(W) + 0.5) / W - 0.5) * 2 * math.pi
-    ct, st = np.cos(theta)[:, None], np.sin(theta)[:, None]
-    d = np.stack([ct * np.sin(phi)[None], np.broadcast_to(st, (H, W)), ct * np.cos(phi)[None]], axis=-1)
-    ds = d @ R0  # rows: R0^T d
-    u = (np.arctan2(ds[..., 0], ds[..., 2]) / (2 * math.pi) + 0.5) * W - 0.5
-    v = (np.arcsin(np.clip(ds[..., 1], -1, 1)) / math.pi + 0.5) * H - 0.5
-    pad = 4
-    Ip = np.pad(I, ((pad, pad), (pad, pad)), mode="wrap")
-    Ip[:pad] = Ip[pad:pad + 1]
-    Ip[-pad:] = Ip[-pad - 1:-pad]
-    return map_coordinates(Ip, [v + pad, u + pad], order=order, mode="nearest")
+    return rotate_pano(I, R0, order=order)
 
 
 def _euler(yaw: float, pitch: float, roll: float) -> np.ndarray:
