@@ -29,9 +29,12 @@ demo: $(STAMP)
 	$(PANOSCAN) generate --out $(DEMO_DIR)/dataset --preset quick
 	$(PANOSCAN) validate $(DEMO_DIR)/dataset
 	$(PANOSCAN) inspect $(DEMO_DIR)/dataset/scenes/scene_000000.h5 --out $(DEMO_DIR)/scene_000000.png
-	@for m in $$($(PANOSCAN) ls methods --json | $(PY) -c 'import json,sys; print(" ".join(d["name"] for d in json.load(sys.stdin) if "error" not in d))'); do \
+	@for m in $$($(PANOSCAN) ls methods --json | $(PY) -c 'import json,sys; print(" ".join(d["name"] for d in json.load(sys.stdin) if "error" not in d and d.get("cost", "fast") == "fast"))'); do \
 	  $(PANOSCAN) bench --method $$m --data $(DEMO_DIR)/dataset --split test --out $(DEMO_DIR)/results --timeout 1800 || exit 1; \
 	done
+	@slow=$$($(PANOSCAN) ls methods --json | $(PY) -c 'import json,sys; print(" ".join(d["name"] for d in json.load(sys.stdin) if "error" not in d and d.get("cost") == "slow"))'); \
+	  [ -z "$$slow" ] || { echo; echo "not run by the demo (minutes a scene): $$slow; to rank them too:"; \
+	  echo "  for m in $$slow; do $(PANOSCAN) bench --method \$$m --data $(DEMO_DIR)/dataset --split test --out $(DEMO_DIR)/results; done"; echo; }
 	$(PANOSCAN) leaderboard $(DEMO_DIR)/results/dataset
 	$(PANOSCAN) leaderboard $(DEMO_DIR)/results/dataset --format html --data $(DEMO_DIR)/dataset --out $(DEMO_DIR)/leaderboard.html
 	@echo

@@ -322,6 +322,9 @@ class Method(Plugin):
     #: The Config field that names a weight file, when the Config has it: the file's sha256, not the value,
     #: enters the run key, and results and the leaderboard show its short hash and training dataset.
     checkpoint_field: ClassVar[str] = "checkpoint"
+    #: ``"fast"`` (a quick-preset scene in about a minute here) or ``"slow"`` (minutes a scene): ``make demo``
+    #: benches the fast methods and prints the command that ranks the slow ones too.
+    cost: ClassVar[str] = "fast"
 
     def __init__(self, config: Any = None) -> None:
         cfg_cls = type(self).Config

@@ -321,6 +321,7 @@ class CMaxSLAM(Method):
     """CMax-SLAM: front-end angular velocities + back-end spline refinement; the image is its panoramic IWE."""
 
     name = "cmax-slam"
+    cost = "slow"
     requires = ()
     uses_gt_poses = False
     Config = CMaxSLAMConfig
@@ -354,6 +355,7 @@ class CMaxSLAMSMT(Method):
     """CMax-SLAM's trajectory + SMT mapping: per-pixel gradient EKF and Poisson integration (the paper's row)."""
 
     name = "cmax-slam-smt"
+    cost = "slow"
     requires = ()
     uses_gt_poses = False
     Config = CMaxSLAMSMTConfig

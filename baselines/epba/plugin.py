@@ -224,6 +224,7 @@ class Epba(_Base):
     """EPBA: photometric bundle adjustment of the log-brightness map and the rotations (sparse LM, PCG)."""
 
     name = "epba"
+    cost = "slow"
     Config = EpbaConfig
 
     def reconstruct(self, scene: Scene) -> Reconstruction:
@@ -241,6 +242,7 @@ class Emba(_Base):
     """EMBA: linearised EPBA on a gradient map (LM with the 2 x 2-block Schur complement), Poisson image."""
 
     name = "emba"
+    cost = "slow"
     Config = EmbaConfig
 
     def reconstruct(self, scene: Scene) -> Reconstruction:

@@ -34,6 +34,7 @@ def _describe(group: str, name: str) -> dict:
     info["requires"] = list(getattr(obj, "requires", ()) or ())
     if group == "methods":
         info["uses_gt_poses"] = bool(getattr(obj, "uses_gt_poses", False))
+        info["cost"] = str(getattr(obj, "cost", "fast"))
     if group == "metrics":
         for key in ("higher_is_better", "range", "kind", "unit"):
             if hasattr(obj, key):

@@ -49,6 +49,7 @@ def test_registered_method_contract(name, tiny):
     assert isinstance(cls.uses_gt_poses, bool)
     assert isinstance(cls.requires, tuple) and all(isinstance(r, str) for r in cls.requires)
     assert isinstance(cls.version, str) and cls.version
+    assert cls.cost in ("fast", "slow")  # make demo benches the fast ones
     assert dataclasses.is_dataclass(cls.Config)
     assert cls.Config.__dataclass_params__.frozen
     method = cls()
