@@ -8,8 +8,10 @@ IWE for ``cmax-slam``; the per-pixel EKF for ``cmax-slam-smt``, :mod:`.smt`) and
 
 Budgets: a scene with more than ``max_events`` events is refused before any work, and a run that passes
 ``time_budget_s`` CPU seconds of its process (``time.process_time``: on a shared machine wall time measures
-the neighbours; the harness's ``--timeout`` is the wall-clock limit) raises (a killed run keeps nothing). The defaults finish a quick-preset scene
-(davis240, ~12 M events) well inside 5 minutes on 2 cores.
+the neighbours; the harness's ``--timeout`` is the wall-clock limit) raises (a killed run keeps nothing).
+The defaults finish a quick-preset scene inside 5 minutes: quick20 scene_000003 (davis240, 2.7 M events,
+7.6 s, 180 deg) took 136 s wall end to end (front-end 46 s, back-end 83 s, mapping 3 s) on the shared
+2-core machine under load ~16, single-threaded.
 """
 
 from __future__ import annotations
