@@ -190,7 +190,7 @@ def test_enhancement_module_param_count_and_identity_at_alpha_zero():
     # stem 16*9+16, per block 2 * (16*16*9 + 16), head 16+1, alpha 1
     assert count_params(one) == 160 + 4640 + 17 + 1 == 4818
     assert count_params(two) == 160 + 2 * 4640 + 17 + 1 == 9458
-    assert float(one.alpha) == pytest.approx(0.1)
+    assert float(one.alpha.detach()) == pytest.approx(0.1)
     x = torch.rand(2, 1, 16, 32)
     with torch.no_grad():
         one.alpha.zero_()
