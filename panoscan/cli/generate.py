@@ -33,7 +33,7 @@ HELP = "generate a PanoScan dataset (resumable, deterministic, parallel, Dask)"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``panoscan generate``."""
     p.add_argument("--out", required=True, help="dataset folder (created; resumed when it exists)")
-    p.add_argument("--preset", default="paper", help="paper | quick | tiny (default paper)")
+    p.add_argument("--preset", default="paper", help="paper | quick | e2pano-train | tiny (default paper)")
     p.add_argument("--n", type=int, help="number of scenes")
     p.add_argument("--source", help="procedural | synthetic | folder:PATH")
     p.add_argument("--source-arg", action="append", metavar="KEY=VALUE", default=[],

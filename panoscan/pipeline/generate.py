@@ -151,11 +151,19 @@ class GenerateConfig:
 
 
 #: Named configurations. ``paper`` is PanoScan as the E2Pano paper describes it; ``quick`` is what
-#: ``make demo`` runs (a few minutes); ``tiny`` runs in seconds for tests.
+#: ``make demo`` runs (a few minutes); ``e2pano-train`` is E2Pano's training set; ``tiny`` runs in seconds for tests.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": {
         "n": 4, "n_test": 2, "val_fraction": 0.25, "sensor": "davis240", "scan": "yaw-sweep",
+        "scan_overrides": {"speed_dps": [25.0, 30.0], "yaw_extent_deg": [180.0, 180.0]},
+        "source_config": {"height": 512},
+        "gt_height": 256,
+    },
+    # E2Pano's `cpu` training set (`make train-e2pano`): the quick preset's scenes with their own seed (disjoint
+    # from a quick dataset of seed 0), no test split.
+    "e2pano-train": {
+        "n": 128, "n_test": 0, "val_fraction": 0.1, "seed": 1, "sensor": "davis240", "scan": "yaw-sweep",
         "scan_overrides": {"speed_dps": [25.0, 30.0], "yaw_extent_deg": [180.0, 180.0]},
         "source_config": {"height": 512},
         "gt_height": 256,
