@@ -110,6 +110,10 @@ class _E2PanoBase(Method):
 
         return E2PanoTrainer()
 
+    def checkpoint_file(self) -> Path:
+        """The checkpoint whose sha256 enters the run key (``builtin:NAME`` resolved; a missing one is an error)."""
+        return resolve_checkpoint(self.config.checkpoint)
+
     def setup(self) -> None:
         """Load the checkpoint (safetensors, sha256 checked against its sidecar) and build its network."""
         import torch

@@ -22,6 +22,7 @@ with more events, so the network's cost is bounded), then:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -232,6 +233,13 @@ class _E2VIDBase(Method):
         from baselines.e2vid.train import E2VIDTrainer
 
         return E2VIDTrainer()
+
+    def checkpoint_file(self) -> Path | None:
+        """The weight file whose sha256 enters the run key ("" = the committed ``cpu`` checkpoint)."""
+        from baselines.e2vid.checkpoint import default_checkpoint
+
+        path = Path(self.config.checkpoint).expanduser() if self.config.checkpoint else default_checkpoint()
+        return path if path.is_file() else None
 
     def setup(self) -> None:
         """Load the network (the committed checkpoint unless ``checkpoint`` names one)."""
