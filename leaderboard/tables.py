@@ -370,7 +370,9 @@ def gauge_note(runs: list[Run]) -> str | None:
     although they returned a trajectory are named.
     """
     def fitted(r: Run) -> int:
-        return sum(1 for rec in r.per_scene.values() if (rec.get("gauge") or {}).get("mode") == "trajectory")
+        # a scored scene records the fit (a dict); a failed one only the run's option (a string)
+        return sum(1 for rec in r.per_scene.values()
+                   if isinstance(rec.get("gauge"), dict) and rec["gauge"].get("mode") == "trajectory")
 
     aligned = [r.label for r in runs if fitted(r)]
     unaligned = [r.label for r in runs if r.summary.get("gauge") == "none"

@@ -572,3 +572,16 @@ def test_timing_cells_print_three_significant_digits():
     assert _num(Cell(value=12.345, std=0.678, decimals=None), " ± ") == "12.3 ± 0.7"
     assert _num(Cell(value=1234.0, std=51.2, decimals=None), " ± ") == "1234 ± 51"
     assert _clip("the dagger marks the methods that read ground-truth poses", 30) == "the dagger marks the methods…"
+
+
+def test_gauge_note_reads_failed_scenes_whose_gauge_is_the_option_string():
+    """A failed scene's record carries the run's --gauge option (a string), a scored one the fit (a dict)."""
+    from types import SimpleNamespace
+
+    from leaderboard.tables import gauge_note
+
+    run = SimpleNamespace(label="own", summary={"gauge": "trajectory"}, per_scene={
+        "a": {"status": "ok", "gauge": {"mode": "trajectory", "R0_axis_angle_deg": [0, 0, 1]}},
+        "b": {"status": "error", "gauge": "trajectory"}})
+    note = gauge_note([run])
+    assert note and "gauge-aligned: own" in note
