@@ -34,6 +34,7 @@ import os
 import random
 import sys
 import time
+import types
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -300,6 +301,9 @@ def plot_curves(history: Sequence[Mapping[str, Any]], path: str | os.PathLike[st
     try:
         import matplotlib
 
+        if not isinstance(matplotlib, types.ModuleType):
+            # colour-science's plotting puts a MagicMock in sys.modules when matplotlib is not installed
+            raise ImportError("matplotlib is a stand-in, not the package")
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:

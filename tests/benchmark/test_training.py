@@ -216,3 +216,17 @@ def test_torchrun_two_processes_match_one(tmp_path, data_dir):
     assert np.allclose(two["val_psnr"], one["val_psnr"], atol=1e-3)
     side = json.loads((tmp_path / "two" / "final.json").read_text())
     assert side["world_size"] == 2
+
+
+def test_curves_are_drawn_when_matplotlib_is_a_stand_in(tmp_path, monkeypatch):
+    """colour-science replaces a missing matplotlib by a MagicMock in sys.modules: draw with OpenCV then."""
+    import sys
+    from unittest.mock import MagicMock
+
+    from benchmark.training.loop import plot_curves
+
+    monkeypatch.setitem(sys.modules, "matplotlib", MagicMock())
+    monkeypatch.setitem(sys.modules, "matplotlib.pyplot", MagicMock())
+    rows = [{"epoch": e, "loss": 1.0 / e, "val_psnr": 10.0 + e} for e in (1, 2, 3)]
+    out = plot_curves(rows, tmp_path / "c.png")
+    assert out.stat().st_size > 1000
