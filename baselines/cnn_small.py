@@ -50,17 +50,10 @@ def resolve_checkpoint(value: str) -> Path:
     Raises:
         PanoScanError: an unknown builtin name or a missing file.
     """
-    if value.startswith("builtin:"):
-        key = value.split(":", 1)[1]
-        if key not in BUILTIN_CHECKPOINTS:
-            raise PanoScanError(f"cnn-small: no builtin checkpoint {key!r} (have: {', '.join(BUILTIN_CHECKPOINTS)})")
-        path = _WEIGHTS_DIR / BUILTIN_CHECKPOINTS[key]
-    else:
-        path = Path(value).expanduser()
-    if not path.is_file():
-        raise PanoScanError(f"cnn-small: checkpoint {path} does not exist (train one with `panoscan train "
-                            "cnn-small --data DIR --out RUN` and pass --method-arg checkpoint=RUN/final.safetensors)")
-    return path
+    from benchmark.training.checkpoints import resolve_checkpoint as resolve
+
+    return resolve(value, BUILTIN_CHECKPOINTS, _WEIGHTS_DIR, who="cnn-small",
+                   how_to_train="train one with `panoscan train cnn-small --data DIR --out RUN`")
 
 
 def event_features(scene: Any, shape: tuple[int, int], *, percentile: float = 99.0, batch: int = 100,

@@ -39,18 +39,10 @@ def resolve_checkpoint(value: str) -> Path:
     Raises:
         PanoScanError: an unknown builtin name or a missing file.
     """
-    if value.startswith("builtin:"):
-        key = value.split(":", 1)[1]
-        if key not in BUILTIN_CHECKPOINTS:
-            raise PanoScanError(f"e2pano: no builtin checkpoint {key!r} (have: {', '.join(BUILTIN_CHECKPOINTS)})")
-        path = WEIGHTS_DIR / BUILTIN_CHECKPOINTS[key]
-    else:
-        path = Path(value).expanduser()
-    if not path.is_file():
-        raise PanoScanError(f"e2pano: checkpoint {path} does not exist (train one with `make train-e2pano`, or "
-                            "`panoscan train e2pano --data DIR --out RUN`, and pass --method-arg "
-                            "checkpoint=RUN/final.safetensors)")
-    return path
+    from benchmark.training.checkpoints import resolve_checkpoint as resolve
+
+    return resolve(value, BUILTIN_CHECKPOINTS, WEIGHTS_DIR, who="e2pano",
+                   how_to_train="train one with `make train-e2pano`, or `panoscan train e2pano --data DIR --out RUN`,")
 
 
 @dataclass(frozen=True)

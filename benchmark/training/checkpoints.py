@@ -27,7 +27,7 @@ from typing import Any
 
 from panoscan.errors import MissingDependencyError, PanoScanError
 
-__all__ = ["save_checkpoint", "load_checkpoint", "load_sidecar", "checkpoint_identity", "sidecar_path",
+__all__ = ["resolve_checkpoint", "save_checkpoint", "load_checkpoint", "load_sidecar", "checkpoint_identity", "sidecar_path",
            "file_sha256", "short_sha", "save_training_state", "load_training_state", "FORMAT", "CheckpointError"]
 
 #: The sidecar's ``format`` field.
@@ -270,3 +270,30 @@ def load_training_state(path: str | os.PathLike[str]) -> tuple[dict[str, Any], d
     if skeleton is None:
         raise CheckpointError(f"{path} is a model checkpoint, not a training state (its sidecar has no 'state')")
     return _join_tensors(skeleton, tensors), sidecar
+
+
+def resolve_checkpoint(value: str, builtins: Mapping[str, str], weights_dir: Path, *, who: str,
+                       how_to_train: str) -> Path:
+    """The checkpoint file a method's config value names: ``builtin:NAME`` (shipped in ``weights_dir``) or a path.
+
+    Args:
+        value: the config value.
+        builtins: builtin name -> file name in ``weights_dir``.
+        weights_dir: the folder of the shipped checkpoints.
+        who: the method's name, for the errors.
+        how_to_train: what the missing-file error tells the user to run.
+
+    Raises:
+        PanoScanError: an unknown builtin name or a missing file.
+    """
+    if value.startswith("builtin:"):
+        key = value.split(":", 1)[1]
+        if key not in builtins:
+            raise PanoScanError(f"{who}: no builtin checkpoint {key!r} (have: {', '.join(builtins)})")
+        path = Path(weights_dir) / builtins[key]
+    else:
+        path = Path(value).expanduser()
+    if not path.is_file():
+        raise PanoScanError(f"{who}: checkpoint {path} does not exist ({how_to_train} and pass --method-arg "
+                            "checkpoint=RUN/final.safetensors)")
+    return path
