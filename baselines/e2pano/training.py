@@ -41,8 +41,8 @@ _MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(ModelConfig))
 
 
 @dataclass(frozen=True)
-class E2PanoTrainConfig:
-    """One training configuration (flat: the model's fields are ModelConfig's).
+class E2PanoTrainConfig(ModelConfig):
+    """One training configuration: the model's fields (inherited from ModelConfig, defaults there) + training's.
 
     Attributes:
         epochs, batch_size, val_batch_size: the loop's.
@@ -78,22 +78,6 @@ class E2PanoTrainConfig:
     batch: int = 100
     density_control: bool = False
     init_checkpoint: str = ""
-    map_height: int = 128
-    encoder: str = "alexnet_s8"
-    enc_downsample: int = 1
-    patch: int = 16
-    d_model: int = 256
-    layers: int = 4
-    heads: int = 8
-    mlp_ratio: float = 2.0
-    enhance: bool = True
-    enh_channels: int = 16
-    enh_blocks: int = 1
-    alpha_init: float = 0.1
-    memory_pos: bool = True
-    head_channels: int = 16
-    skip_head: bool = True
-    aux_channels: int = 3
 
     def __post_init__(self) -> None:
         if self.repeats < 1:
