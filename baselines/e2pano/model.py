@@ -37,8 +37,8 @@ from torch import nn
 
 from panoscan.errors import PanoScanError
 
-__all__ = ["ModelConfig", "EnhancementModule", "PosMLP", "DecoderBlock", "E2PanoNet", "build_encoder_for",
-           "count_params"]
+__all__ = ["ModelConfig", "EnhancementModule", "PosMLP", "DecoderBlock", "UNetHead", "E2PanoNet",
+           "build_encoder_for", "count_params"]
 
 #: Encoders the model knows how to build, with (output key, channels, stride).
 ENCODER_SPECS: dict[str, tuple[str, int, int]] = {
@@ -73,6 +73,10 @@ class ModelConfig:
         head_channels: channels of the un-patched feature map.
         skip_head: the full-resolution head over [features, I_enh, aux] (beyond paper).
         aux_channels: extra full-resolution inputs of the skip head (0 = none).
+        unet_levels: 0 = the heads above; > 0 (beyond paper) replaces them with a U-Net of this many
+            down-samplings over [I_enh, aux], the decoder's tokens joining it at the bottleneck
+            (:class:`UNetHead`); needs ``skip_head``.
+        unet_channels: that U-Net's channels at full resolution (doubled per level, capped at 8x).
     """
 
     map_height: int = 128
@@ -91,6 +95,8 @@ class ModelConfig:
     head_channels: int = 16
     skip_head: bool = True
     aux_channels: int = 3
+    unet_levels: int = 0
+    unet_channels: int = 16
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODER_SPECS:
@@ -106,6 +112,12 @@ class ModelConfig:
             raise PanoScanError(f"e2pano: enc_downsample {self.enc_downsample} must divide map_height")
         if self.aux_channels and not self.skip_head:
             raise PanoScanError("e2pano: aux_channels need skip_head=True (they enter the full-resolution head)")
+        if self.unet_levels < 0 or (self.unet_levels and (not self.skip_head
+                                                         or self.map_height % 2 ** self.unet_levels)):
+            raise PanoScanError(f"e2pano: unet_levels {self.unet_levels} must be >= 0, need skip_head=True and "
+                                f"2**unet_levels dividing map_height {self.map_height}")
+        if self.unet_channels < 4:
+            raise PanoScanError(f"e2pano: unet_channels must be >= 4, got {self.unet_channels}")
 
     @property
     def stride(self) -> int:
@@ -265,6 +277,76 @@ class SkipHead(nn.Module):
         return self.merge(torch.cat([f, h], dim=1))
 
 
+def _pad_sphere(x: torch.Tensor) -> torch.Tensor:
+    """Pad an equirectangular map by one column each side, circularly (longitude wraps)."""
+    return F.pad(x, (1, 1, 0, 0), mode="circular")
+
+
+def _upsample_sphere(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinear up-sampling to ``size`` with longitude wrapping (one circular column each side, cropped)."""
+    h, w = x.shape[-2:]
+    f = size[1] // w
+    if f * w != size[1]:
+        return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+    up = F.interpolate(_pad_sphere(x), size=(size[0], size[1] + 2 * f), mode="bilinear", align_corners=False)
+    return up[..., f:f + size[1]]
+
+
+class _SphereConv(nn.Module):
+    """Two 3x3 convolutions, longitude padded circularly (:func:`_pad_sphere`), latitude by zeros; LeakyReLU."""
+
+    def __init__(self, cin: int, cout: int) -> None:
+        super().__init__()
+        self.c1 = nn.Conv2d(cin, cout, 3, padding=(1, 0))
+        self.c2 = nn.Conv2d(cout, cout, 3, padding=(1, 0))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.leaky_relu(self.c1(_pad_sphere(x)), 0.01)
+        return F.leaky_relu(self.c2(_pad_sphere(x)), 0.01)
+
+
+class UNetHead(nn.Module):
+    """The beyond-paper U-Net head: local detail at full resolution, the LSR's global context at the bottom.
+
+    ``levels`` down-samplings (2x2 average pooling) of [I_enh, aux]; at the bottleneck the decoder's tokens
+    (resized to its grid when the token grid differs) are projected and concatenated; bilinear up-sampling
+    with skip connections back to full resolution. Longitude wraps (circular padding): the seam of the
+    equirectangular map is not an edge.
+    """
+
+    def __init__(self, cin: int, c: int, levels: int, token_dim: int) -> None:
+        super().__init__()
+        chans = [c * min(2 ** i, 8) for i in range(levels + 1)]
+        self.down = nn.ModuleList()
+        prev = cin
+        for ch in chans[:-1]:
+            self.down.append(_SphereConv(prev, ch))
+            prev = ch
+        self.tok = nn.Conv2d(token_dim, chans[-1], 1)
+        self.bottom = _SphereConv(prev + chans[-1], chans[-1])
+        self.up = nn.ModuleList()
+        prev = chans[-1]
+        for ch in reversed(chans[:-1]):
+            self.up.append(_SphereConv(prev + ch, ch))
+            prev = ch
+        self.out_channels = chans[0]
+
+    def forward(self, x: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """Features (``out_channels`` x H x W) of the inputs ``x`` and the token grid ``tokens`` (N x D x h x w)."""
+        skips = []
+        for blk in self.down:
+            x = blk(x)
+            skips.append(x)
+            x = F.avg_pool2d(x, 2)
+        t = self.tok(tokens)
+        if t.shape[-2:] != x.shape[-2:]:
+            t = F.interpolate(t, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        x = self.bottom(torch.cat([x, t], dim=1))
+        for blk, s in zip(self.up, reversed(skips)):
+            x = blk(torch.cat([_upsample_sphere(x, tuple(s.shape[-2:])), s], dim=1))
+        return x
+
+
 class E2PanoNet(nn.Module):
     """Enhancement + frozen encoder + LSR decoder + luma head (see the module docstring)."""
 
@@ -284,6 +366,13 @@ class E2PanoNet(nn.Module):
         self.blocks = nn.ModuleList(DecoderBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(d)
         p = cfg.patch
+        self.unet = None
+        if cfg.unet_levels:
+            self.unpatch = None
+            self.skip = None
+            self.unet = UNetHead(1 + cfg.aux_channels, cfg.unet_channels, cfg.unet_levels, d)
+            self.out = nn.Conv2d(self.unet.out_channels, 1, 1)
+            return
         self.unpatch = nn.Linear(d, cfg.head_channels * p * p)
         if cfg.skip_head:
             cin = cfg.head_channels + 1 + cfg.aux_channels
@@ -334,6 +423,10 @@ class E2PanoNet(nn.Module):
         for blk in self.blocks:
             q = blk(q, mem_k, mem_v)
         q = self.norm(q)
+        if self.unet is not None:
+            parts = [enh] + ([batch["aux"].to(enh.dtype)] if cfg.aux_channels else [])
+            grid = q.transpose(1, 2).reshape(n, cfg.d_model, gh, gw)
+            return torch.sigmoid(self.out(self.unet(torch.cat(parts, dim=1), grid)))
         p = cfg.patch
         u = self.unpatch(q).transpose(1, 2).reshape(n, cfg.head_channels * p * p, gh, gw)
         u = F.pixel_shuffle(u, p)  # N x head_channels x H x W

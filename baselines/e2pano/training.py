@@ -15,7 +15,8 @@ paper's schedule per step: linear warm-up ``lr_start -> lr_max`` over ``warmup_e
 every ``cycle_epochs`` between ``lr_max`` and ``lr_min``; gradient clipping at ``grad_clip``.
 
 Configs: ``paper`` is the paper's (512 x 1024 map, DINOv2-L, 12 x 1024 decoder, lr 5e-5 -> 5e-6); ``cpu`` is
-sized for a 2-core CPU (128 x 256 map, AlexNet conv1-2 frozen, 4 x 256 decoder) with a 20x higher learning
+sized for a 2-core CPU (128 x 256 map, AlexNet conv1-2 frozen, 4 x 256 decoder, the beyond-paper U-Net head
+of :class:`~baselines.e2pano.model.UNetHead`) with a 20x higher learning
 rate because it trains for a few hundred steps, not the paper's hundreds of epochs; ``tiny`` is for tests.
 """
 
@@ -112,7 +113,7 @@ _PAPER = dict(epochs=100, batch_size=8, repeats=1, lr_max=5e-5, lr_min=5e-6, lr_
 
 #: The named configurations ``panoscan train e2pano --config NAME`` offers.
 TRAIN_CONFIGS: dict[str, E2PanoTrainConfig] = {
-    "cpu": E2PanoTrainConfig(),
+    "cpu": E2PanoTrainConfig(unet_levels=4),
     "paper": E2PanoTrainConfig(**_PAPER),
     "tiny": E2PanoTrainConfig(epochs=2, batch_size=2, val_batch_size=2, repeats=2, map_height=32, patch=8,
                               d_model=32, layers=1, heads=2, head_channels=4, lr_max=3e-3, lr_min=3e-4,

@@ -224,6 +224,41 @@ def test_a_training_step_lowers_the_loss_on_a_tiny_batch():
     assert net.alpha != pytest.approx(0.1, abs=1e-9)
 
 
+def test_unet_head_wraps_longitude_and_the_unet_model_trains():
+    """The U-Net head is equivariant to yaw shifts by whole bottleneck cells (circular longitude padding)."""
+    from baselines.e2pano.model import ModelConfig, UNetHead
+    from baselines.e2pano.training import E2PanoTrainer
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    head = UNetHead(4, 4, 2, 8).eval()
+    x, tok = torch.rand(1, 4, 16, 32), torch.rand(1, 8, 4, 8)
+    with torch.no_grad():
+        y = head(x, tok)
+        ys = head(torch.roll(x, 8, dims=-1), torch.roll(tok, 2, dims=-1))
+    assert y.shape == (1, 4, 16, 32)
+    assert torch.allclose(torch.roll(y, 8, dims=-1), ys, atol=1e-6)
+    # the seam is not an edge: column 0 sees the last column (through zero padding it could not)
+    x2 = x.clone()
+    x2[..., -1] += 1.0
+    with torch.no_grad():
+        assert not torch.allclose(head(x2, tok)[..., 0], y[..., 0])
+    with pytest.raises(PanoScanError, match="unet_levels"):
+        ModelConfig(map_height=32, patch=8, unet_levels=6)
+    cfg, net = _tiny_model(unet_levels=2, unet_channels=4)
+    tr = E2PanoTrainer()
+    opt = tr.optimizer(net, cfg)
+    batch = _batch(cfg)
+    losses = []
+    for _ in range(8):
+        loss, _ = tr.loss(net, batch, cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert net.unpatch is None and losses[-1] < losses[0]
+
+
 def test_schedule_is_the_papers_warmup_and_warm_restarts():
     from baselines.e2pano.model import warm_restart_lr
 

@@ -10,6 +10,7 @@ PSNR / SSIM at the map resolution):
     + enh           L1 + the enhancement module
     full            L1 + 0.5 edge + 0.3 frequency + enhancement (the cpu config)
     full - aux      full without the physics / coverage / log-count inputs of the head (beyond paper)
+    full - unet     full with the small two-level full-resolution head instead of the U-Net head (beyond paper)
     full - skip     full with the paper's head (un-patch + 1x1 conv), no full-resolution head (beyond paper)
 
     .venv/bin/python tests/perf/ablation_e2pano.py DATA OUT --minutes 4 [--rows baseline full ...]
@@ -31,7 +32,8 @@ ROWS: dict[str, dict[str, object]] = {
     "+ enh": {"w_edge": 0.0, "w_freq": 0.0, "enhance": True},
     "full": {},
     "full - aux": {"aux_channels": 0},
-    "full - skip": {"aux_channels": 0, "skip_head": False},
+    "full - unet": {"unet_levels": 0},
+    "full - skip": {"aux_channels": 0, "skip_head": False, "unet_levels": 0},
 }
 
 
