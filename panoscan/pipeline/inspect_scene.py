@@ -20,6 +20,7 @@ chunks, so memory stays bounded.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -195,6 +196,180 @@ def _trajectory_label(attrs: dict[str, Any]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- sheet
+@dataclass
+class _SceneData:
+    """What one pass over a scene file gathers for its sheet (the events are read once, in chunks)."""
+
+    attrs: dict[str, Any]
+    content: str
+    luma: np.ndarray | None  # GT luma, H x W
+    mask: np.ndarray | None  # GT mask, H x W
+    t_us: np.ndarray | None  # trajectory times
+    q: np.ndarray | None  # trajectory quaternions
+    pano: tuple[int, int]  # (H, W) of the sphere panels
+    t_range: tuple[int, int]
+    bins: int
+    counts: np.ndarray | None  # events on the sphere (None without a trajectory)
+    pos: np.ndarray  # positive events per sensor pixel
+    neg: np.ndarray
+    r_pos: np.ndarray  # positive events per rate bin
+    r_neg: np.ndarray
+    centres: np.ndarray | None  # rate bin centres (s)
+    n_ev: int
+    frames: list[tuple[np.ndarray, int]]  # (frame, t_us) shown
+    sensor: tuple[int, int]
+
+
+def _pano_shape(attrs: dict[str, Any], luma: np.ndarray | None) -> tuple[int, int]:
+    """The sphere panels' (H, W): the GT's, else the file's ``pano_shape``, else :data:`_FALLBACK_PANO`."""
+    if luma is not None:
+        return luma.shape
+    if isinstance(attrs.get("pano_shape"), list) and len(attrs["pano_shape"]) == 2:
+        return tuple(int(v) for v in attrs["pano_shape"])  # type: ignore[return-value]
+    return _FALLBACK_PANO
+
+
+def _picked_frames(sc: Any, n_frames: int) -> list[tuple[np.ndarray, int]]:
+    """Up to ``n_frames`` stored frames, evenly spread over the recording, with their times."""
+    if not sc.has_frames:
+        return []
+    ft = sc.frames_t
+    picks = np.linspace(0, len(ft) - 1, num=min(n_frames, len(ft))).round().astype(int)
+    return [(np.asarray(sc.frames(int(i), int(i) + 1))[0], int(ft[i])) for i in picks]
+
+
+def _read_scene(path: Path, n_frames: int, rate_bins: int) -> _SceneData:
+    """Everything the sheet shows of the scene file at ``path``, its events accumulated chunk by chunk."""
+    from panoscan.errors import FormatError
+    from panoscan.format import Scene
+    from panoscan.geometry import event_map
+
+    with Scene(path) as sc:
+        attrs = sc.attrs
+        luma = np.asarray(sc.gt_luma, dtype=np.float32) if sc.has_gt else None
+        mask = np.asarray(sc.gt_mask) if sc.has_gt else None
+        try:
+            t_us, q = sc.trajectory
+        except FormatError:
+            t_us = q = None
+        camera = sc.camera if (t_us is not None) else None
+        H, W = _pano_shape(attrs, luma)
+        t0, t1 = sc.t_range_us
+        bins = int(max(1, min(rate_bins, (t1 - t0) // 1000 + 1)))
+        counts = np.zeros((H, W)) if t_us is not None else None
+        pos = np.zeros((sc.height, sc.width), np.int64)
+        neg = np.zeros_like(pos)
+        r_pos, r_neg = np.zeros(bins, np.int64), np.zeros(bins, np.int64)
+        centres = None
+        n_ev = 0
+        for chunk in sc.iter_events(2_000_000):
+            if counts is not None:
+                counts += event_map(chunk, camera, t_us, q, H, W)
+            a, b = sensor_event_images(chunk, sc.width, sc.height)
+            pos += a
+            neg += b
+            centres, rp, rn = event_rate(chunk["t"], chunk["p"], t0, t1, bins)
+            r_pos += rp
+            r_neg += rn
+            n_ev += len(chunk)
+        return _SceneData(attrs, str(attrs.get("content", "scene")), luma, mask, t_us, q, (H, W), (t0, t1), bins,
+                          counts, pos, neg, r_pos, r_neg, centres, n_ev, _picked_frames(sc, n_frames),
+                          (sc.width, sc.height))
+
+
+def _gt_panels(d: _SceneData, sid: str, width: int) -> tuple[list[tuple[str, np.ndarray]], float | None]:
+    """(the GT luma and coverage-mask panels, the mask's share of the sphere); none without GT."""
+    from panoscan.geometry import sphere_fraction
+
+    if d.luma is None or d.mask is None:
+        return [], None
+    H, W = d.pano
+    mask_img = np.where(d.mask > 0, 0.85, 0.15).astype(np.float32)
+    sphere = sphere_fraction(d.mask > 0)
+    split = d.attrs.get("split", "?")
+    return [("gt_luma", _label(_fit(_to_u8(d.luma), width), f"{sid}  GT luma {H}x{W}  split {split}")),
+            ("gt_mask", _label(_fit(_to_u8(mask_img), width), f"coverage mask: {100 * sphere:.1f} % of the sphere"))
+            ], sphere
+
+
+def _sphere_panels(d: _SceneData, head: str, width: int) -> list[tuple[str, np.ndarray]]:
+    """The event-count panorama, and for files without GT a crop around the events; none without poses."""
+    import cv2
+
+    if d.counts is None:
+        return []
+    H, W = d.pano
+    ev_img = _log_image(d.counts, d.mask > 0 if d.mask is not None else None)
+    colored = cv2.applyColorMap(_to_u8(ev_img), cv2.COLORMAP_INFERNO)
+    out = [("sphere_events", _label(_fit(colored, width), f"{head}event count on the sphere {H}x{W} (stored "
+                                                          f"trajectory): {d.n_ev:,} events, log scale"))]
+    box = _crop_box(d.counts) if d.luma is None else None
+    if box is not None:
+        r0, r1, c0, cw = box
+        crop = np.take(colored[r0:r1], np.arange(c0, c0 + cw) % W, axis=1)
+        scale = min(4.0, width / crop.shape[1], 360 / max(1, crop.shape[0]))
+        crop = cv2.resize(crop, (max(1, round(crop.shape[1] * scale)), max(1, round(crop.shape[0] * scale))),
+                          interpolation=cv2.INTER_NEAREST)
+        out.append(("sphere_events_crop", _label(_pad_to(crop, width), f"the same, rows {r0}..{r1 - 1}, columns "
+                                                                      f"{c0 % W}..{(c0 + cw - 1) % W} "
+                                                                      f"(x{scale:.1f})")))
+    return out
+
+
+def _rate_panel(d: _SceneData, width: int) -> list[tuple[str, np.ndarray]]:
+    """The event rate over time (all, positive, negative), in the unit that suits its size."""
+    if d.centres is None or not d.n_ev:
+        return []
+    dur_s = (d.t_range[1] - d.t_range[0]) * 1e-6
+    bw = max(dur_s / d.bins, 1e-6)
+    tot = (d.r_pos + d.r_neg) / bw
+    unit, div = ("M events/s", 1e6) if tot.max() >= 1e6 else (("k events/s", 1e3) if tot.max() >= 1e3 else
+                                                              ("events/s", 1.0))
+    plot = _plot(d.centres, {"all": tot / div, "positive": d.r_pos / bw / div, "negative": d.r_neg / bw / div},
+                 width, 200, unit=unit)
+    return [("event_rate", _label(plot, f"event rate: {d.n_ev:,} events over {dur_s:.4g} s, mean "
+                                        f"{d.n_ev / max(dur_s, 1e-9) / 1e6:.3g} M events/s, {d.bins} bins"))]
+
+
+def _frames_panel(frames: list[tuple[np.ndarray, int]], width: int) -> list[tuple[str, np.ndarray]]:
+    """The stored frames side by side (display gamma, each scaled to its 99.5th percentile)."""
+    if not frames:
+        return []
+    tiles = []
+    tile_w = width // len(frames)
+    for f, t in frames:
+        g = np.clip(f / max(float(np.percentile(f, 99.5)), 1e-6), 0, 1) ** (1 / 2.2)
+        tiles.append(_label(_fit(_to_u8(g), tile_w), f"frame t={t / 1e6:.2f}s"))
+    hmax = max(t.shape[0] for t in tiles)
+    tiles = [np.vstack([t, np.zeros((hmax - t.shape[0], t.shape[1], 3), np.uint8)]) for t in tiles]
+    return [("frames", np.hstack(tiles))]
+
+
+def _trajectory_panel(d: _SceneData, width: int) -> list[tuple[str, np.ndarray]]:
+    """Yaw, pitch and roll over time, one band each; none without a trajectory."""
+    if d.q is None:
+        return []
+    from panoscan.trajectories import trajectory_angles
+
+    ang = trajectory_angles(d.q)
+    return [("trajectory", _label(_plot_bands((d.t_us - d.t_us[0]) / 1e6, ang, width, 260),
+                                  _trajectory_label(d.attrs)))]
+
+
+def _facts(d: _SceneData, names: list[str], sphere: float | None) -> dict[str, Any]:
+    """What the sheet shows, as :func:`scene_contact_sheet` returns it."""
+    ts = d.attrs.get("trajectory_source")
+    traj_kind = None if d.q is None else (
+        "estimate" if isinstance(ts, dict) and not ts.get("ground_truth") else "ground_truth")
+    dur_s = (d.t_range[1] - d.t_range[0]) * 1e-6
+    return {"events": d.n_ev, "content": d.content,
+            "coverage": float(d.mask.mean()) if d.mask is not None else None,
+            "coverage_sphere": sphere, "frames_shown": len(d.frames), "panels": names,
+            "sensor_pixels_with_events": int(np.count_nonzero(d.pos + d.neg)),
+            "sphere_pixels_with_events": int(np.count_nonzero(d.counts)) if d.counts is not None else None,
+            "event_rate_hz": d.n_ev / dur_s if dur_s > 0 else None, "trajectory": traj_kind}
+
+
 def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str] | None = None, *,
                         width: int = 1024, n_frames: int = 4, rate_bins: int = 200) -> tuple[Path, dict[str, Any]]:
     """Write the contact sheet PNG of a scene file (any ``content``); returns its path and what it shows.
@@ -218,125 +393,22 @@ def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str
     """
     import cv2
 
-    from panoscan.errors import FormatError, PanoScanError
-    from panoscan.format import Scene
-    from panoscan.geometry import event_map, sphere_fraction
+    from panoscan.errors import PanoScanError
 
     path = Path(path)
     out = Path(out) if out is not None else Path.cwd() / f"{path.stem}.png"  # never into the dataset folder
-    with Scene(path) as sc:
-        attrs = sc.attrs
-        content = str(attrs.get("content", "scene"))
-        has_gt = sc.has_gt
-        luma = np.asarray(sc.gt_luma, dtype=np.float32) if has_gt else None
-        mask = np.asarray(sc.gt_mask) if has_gt else None
-        try:
-            t_us, q = sc.trajectory
-        except FormatError:
-            t_us = q = None
-        camera = sc.camera if (t_us is not None) else None
-        if luma is not None:
-            H, W = luma.shape
-        elif isinstance(attrs.get("pano_shape"), list) and len(attrs["pano_shape"]) == 2:
-            H, W = (int(v) for v in attrs["pano_shape"])
-        else:
-            H, W = _FALLBACK_PANO
-        t0, t1 = sc.t_range_us
-        bins = int(max(1, min(rate_bins, (t1 - t0) // 1000 + 1)))
-        counts = np.zeros((H, W)) if t_us is not None else None
-        pos = np.zeros((sc.height, sc.width), np.int64)
-        neg = np.zeros_like(pos)
-        r_pos = np.zeros(bins, np.int64)
-        r_neg = np.zeros(bins, np.int64)
-        centres = None
-        n_ev = 0
-        for chunk in sc.iter_events(2_000_000):
-            if counts is not None:
-                counts += event_map(chunk, camera, t_us, q, H, W)
-            a, b = sensor_event_images(chunk, sc.width, sc.height)
-            pos += a
-            neg += b
-            centres, rp, rn = event_rate(chunk["t"], chunk["p"], t0, t1, bins)
-            r_pos += rp
-            r_neg += rn
-            n_ev += len(chunk)
-        frames = []
-        if sc.has_frames:
-            ft = sc.frames_t
-            picks = np.linspace(0, len(ft) - 1, num=min(n_frames, len(ft))).round().astype(int)
-            for i in picks:
-                f = np.asarray(sc.frames(int(i), int(i) + 1))[0]
-                frames.append((f, int(ft[i])))
-        sensor = (sc.width, sc.height)
-    sid = attrs.get("scene_id", path.stem)
-    title = f"{sid}  ({content}, split {attrs.get('split', '?')})"
-    panels: list[np.ndarray] = []
-    names: list[str] = []
-    sphere = None
-    if luma is not None and mask is not None:
-        mask_img = np.where(mask > 0, 0.85, 0.15).astype(np.float32)
-        sphere = sphere_fraction(mask > 0)
-        panels += [_label(_fit(_to_u8(luma), width), f"{sid}  GT luma {H}x{W}  split {attrs.get('split', '?')}"),
-                   _label(_fit(_to_u8(mask_img), width), f"coverage mask: {100 * sphere:.1f} % of the sphere")]
-        names += ["gt_luma", "gt_mask"]
-    if counts is not None:
-        ev_img = _log_image(counts, mask > 0 if mask is not None else None)
-        colored = cv2.applyColorMap(_to_u8(ev_img), cv2.COLORMAP_INFERNO)
-        head = "" if panels else f"{title}  "
-        panels.append(_label(_fit(colored, width), f"{head}event count on the sphere {H}x{W} (stored "
-                                                   f"trajectory): {n_ev:,} events, log scale"))
-        names.append("sphere_events")
-        box = _crop_box(counts) if luma is None else None
-        if box is not None:
-            r0, r1, c0, cw = box
-            crop = np.take(colored[r0:r1], np.arange(c0, c0 + cw) % W, axis=1)
-            scale = min(4.0, width / crop.shape[1], 360 / max(1, crop.shape[0]))
-            crop = cv2.resize(crop, (max(1, round(crop.shape[1] * scale)), max(1, round(crop.shape[0] * scale))),
-                              interpolation=cv2.INTER_NEAREST)
-            panels.append(_label(_pad_to(crop, width), f"the same, rows {r0}..{r1 - 1}, columns {c0 % W}.."
-                                                       f"{(c0 + cw - 1) % W} (x{scale:.1f})"))
-            names.append("sphere_events_crop")
+    d = _read_scene(path, n_frames, rate_bins)
+    sid = d.attrs.get("scene_id", path.stem)
+    title = f"{sid}  ({d.content}, split {d.attrs.get('split', '?')})"
+    panels, sphere = _gt_panels(d, sid, width)
+    panels += _sphere_panels(d, "" if panels else f"{title}  ", width)
     head = "" if panels else f"{title}  "
-    panels.append(_label(_sensor_panel(pos, neg, width),
-                         f"{head}sensor {sensor[0]}x{sensor[1]}: event count (log) | positive red, negative blue"))
-    names.append("sensor_events")
-    dur_s = (t1 - t0) * 1e-6
-    if centres is not None and n_ev:
-        bw = max(dur_s / bins, 1e-6)
-        tot = (r_pos + r_neg) / bw
-        unit, div = ("M events/s", 1e6) if tot.max() >= 1e6 else (("k events/s", 1e3) if tot.max() >= 1e3 else
-                                                                  ("events/s", 1.0))
-        plot = _plot(centres, {"all": tot / div, "positive": r_pos / bw / div, "negative": r_neg / bw / div},
-                     width, 200, unit=unit)
-        panels.append(_label(plot, f"event rate: {n_ev:,} events over {dur_s:.4g} s, mean "
-                                   f"{n_ev / max(dur_s, 1e-9) / 1e6:.3g} M events/s, {bins} bins"))
-        names.append("event_rate")
-    if frames:
-        tiles = []
-        tile_w = width // len(frames)
-        for f, t in frames:
-            g = np.clip(f / max(float(np.percentile(f, 99.5)), 1e-6), 0, 1) ** (1 / 2.2)
-            tiles.append(_label(_fit(_to_u8(g), tile_w), f"frame t={t / 1e6:.2f}s"))
-        hmax = max(t.shape[0] for t in tiles)
-        tiles = [np.vstack([t, np.zeros((hmax - t.shape[0], t.shape[1], 3), np.uint8)]) for t in tiles]
-        panels.append(np.hstack(tiles))
-        names.append("frames")
-    if q is not None:
-        from panoscan.trajectories import trajectory_angles
-
-        ang = trajectory_angles(q)
-        panels.append(_label(_plot_bands((t_us - t_us[0]) / 1e6, ang, width, 260), _trajectory_label(attrs)))
-        names.append("trajectory")
-    sheet = np.vstack([_pad_to(p, width) for p in panels])
+    panels.append(("sensor_events", _label(_sensor_panel(d.pos, d.neg, width),
+                                           f"{head}sensor {d.sensor[0]}x{d.sensor[1]}: event count (log) | "
+                                           "positive red, negative blue")))
+    panels += _rate_panel(d, width) + _frames_panel(d.frames, width) + _trajectory_panel(d, width)
+    sheet = np.vstack([_pad_to(p, width) for _, p in panels])
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), sheet):
         raise PanoScanError(f"cannot write {out}")
-    ts = attrs.get("trajectory_source")
-    traj_kind = None if q is None else (
-        "estimate" if isinstance(ts, dict) and not ts.get("ground_truth") else "ground_truth")
-    return out, {"events": n_ev, "content": content,
-                 "coverage": float(mask.mean()) if mask is not None else None,
-                 "coverage_sphere": sphere, "frames_shown": len(frames), "panels": names,
-                 "sensor_pixels_with_events": int(np.count_nonzero(pos + neg)),
-                 "sphere_pixels_with_events": int(np.count_nonzero(counts)) if counts is not None else None,
-                 "event_rate_hz": n_ev / dur_s if dur_s > 0 else None, "trajectory": traj_kind}
+    return out, _facts(d, [name for name, _ in panels], sphere)

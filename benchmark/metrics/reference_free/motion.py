@@ -81,18 +81,14 @@ def _greedy_bounds(dist: np.ndarray, cap_px: float, cap_n: int) -> np.ndarray:
     return np.asarray(out, dtype=np.int64)
 
 
-def motion_tensor(camera: Any, traj_t_us: np.ndarray, traj_q: np.ndarray, H: int, W: int,
-                  t_range_us: tuple[int, int], *, config: ContextConfig | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Motion tensor M (H x W x 2 x 2), coverage S (H x W) and the number of time steps used.
+def _step_edges(camera: Any, traj_t_us: np.ndarray, traj_q: np.ndarray, t0: float, t1: float, W: int,
+                config: ContextConfig) -> np.ndarray:
+    """Time-step edges (us, sorted, ending at ``t1``) so the fastest footprint pixel moves <= ``max_step_px``.
 
-    Time steps are placed so that the fastest footprint pixel moves at most ``max_step_px`` (latitudes
-    beyond ``acos(min_cos_lat)`` excepted) and no step is longer than ``max_step_s``; each step uses the
-    rotation at its mid time and the mean world-frame angular velocity over it, and visits only the
-    bounding box of the footprint (from the sensor border's projection, 2 px margin; the whole width when
-    a pole is inside).
+    A fine grid (<= 1 ms and <= a quarter of the step cap) bounds the footprint's speed; a new step starts
+    when the accumulated motion or duration would exceed its cap, and a fine interval that alone moves more
+    than ``max_step_px`` is split evenly.
     """
-    from benchmark.metrics.reference_free import _kernels as K
     from panoscan.geometry import (
         interpolate_quats,
         quat_conjugate,
@@ -101,16 +97,7 @@ def motion_tensor(camera: Any, traj_t_us: np.ndarray, traj_q: np.ndarray, H: int
         quat_to_rotvec,
     )
 
-    config = config or ContextConfig()
-    t0, t1 = float(t_range_us[0]), float(t_range_us[1])
-    Muu = np.zeros((H, W))
-    Muv = np.zeros((H, W))
-    Mvv = np.zeros((H, W))
-    S = np.zeros((H, W))
-    if not t1 > t0:
-        return np.zeros((H, W, 2, 2)), S, 0
     kpx = W / (2 * math.pi)
-    # 1. fine grid (<= 1 ms and <= a quarter of the step cap) -> footprint speed bound -> step boundaries.
     fine_dt = min(1000.0, config.max_step_s * 1e6 / 4)
     nf = int(math.ceil((t1 - t0) / fine_dt)) + 1
     tf = np.linspace(t0, t1, nf)
@@ -122,10 +109,8 @@ def motion_tensor(camera: Any, traj_t_us: np.ndarray, traj_q: np.ndarray, H: int
     lat_y = np.abs(coarse @ Rf[:, 1, :].T).max(axis=0)  # |d_y| of the border samples
     cos_lat = np.maximum(np.sqrt(np.clip(1 - lat_y ** 2, 0, 1)), config.min_cos_lat)
     dist = kpx * ang / cos_lat  # px moved by the fastest footprint pixel per fine interval
-    # greedy: a new step starts when the accumulated motion or duration would exceed its cap
     max_fine = max(1, int(config.max_step_s * 1e6 / fine_dt))
     bounds = _greedy_bounds(dist, config.max_step_px, max_fine)
-    # a fine interval that alone moves more than max_step_px is split evenly
     idx = np.unique(np.concatenate([[0], bounds, [nf - 1]]))
     edges = [tf[idx[:-1]]]
     big = np.flatnonzero(dist > config.max_step_px)
@@ -135,7 +120,24 @@ def motion_tensor(camera: Any, traj_t_us: np.ndarray, traj_q: np.ndarray, H: int
             k = int(math.ceil(dist[i] / config.max_step_px))
             extra.append(tf[i] + (tf[i + 1] - tf[i]) * np.arange(1, k) / k)
         edges.append(np.concatenate(extra))
-    te = np.unique(np.concatenate(edges + [[t1]]))
+    return np.unique(np.concatenate(edges + [[t1]]))
+
+
+def _moving_steps(traj_t_us: np.ndarray, traj_q: np.ndarray, te: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The steps between the edges ``te`` that rotate at all (a still step adds nothing to the tensor).
+
+    Returns:
+        (R at each step's mid time (n, 3, 3), mean world angular velocity (n, 3) rad/s, durations (n,) s).
+    """
+    from panoscan.geometry import (
+        interpolate_quats,
+        quat_conjugate,
+        quat_multiply,
+        quat_to_matrix,
+        quat_to_rotvec,
+    )
+
     ta, tb = te[:-1], te[1:]
     tm = 0.5 * (ta + tb)
     qa = interpolate_quats(traj_t_us, traj_q, ta)
@@ -143,18 +145,23 @@ def motion_tensor(camera: Any, traj_t_us: np.ndarray, traj_q: np.ndarray, H: int
     omega = quat_to_rotvec(quat_multiply(qb, quat_conjugate(qa))) / ((tb - ta)[:, None] * 1e-6)
     moving = np.linalg.norm(omega, axis=-1) > 0
     tm, ta, tb, omega = tm[moving], ta[moving], tb[moving], omega[moving]
-    n = tm.shape[0]
-    if n == 0:
-        return np.zeros((H, W, 2, 2)), S, 0
+    if tm.shape[0] == 0:
+        return np.zeros((0, 3, 3)), omega, np.zeros(0)
     R = np.ascontiguousarray(quat_to_matrix(interpolate_quats(traj_t_us, traj_q, tm)))
-    dt = (tb - ta) * 1e-6
-    # 2. footprint boxes from the border (a sample every 2 sensor px; the 2-px box margin covers the rest)
-    border = _border_bearings(camera, 2.0)
-    v0 = np.zeros(n, np.int64)
-    v1 = np.zeros(n, np.int64)
-    u0 = np.zeros(n, np.int64)
-    ul = np.zeros(n, np.int64)
-    margin = 2
+    return R, omega, (tb - ta) * 1e-6
+
+
+def _footprint_boxes(camera: Any, R: np.ndarray, border: np.ndarray, H: int, W: int, margin: int = 2
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per step, the panorama box its footprint lies in: (row start, row end, column start, column count).
+
+    The box bounds the sensor border's projection (``margin`` px around it; columns may wrap); when a pole
+    is inside the footprint the box spans the whole width and reaches that pole. Steps are done 2048 at a
+    time to bound memory.
+    """
+    n = R.shape[0]
+    v0, v1 = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    u0, ul = np.zeros(n, np.int64), np.zeros(n, np.int64)
     for s in range(0, n, 2048):
         Rs = R[s:s + 2048]
         d = np.matmul(border[None], np.swapaxes(Rs, 1, 2))  # (n, b, 3) world directions
@@ -170,8 +177,7 @@ def motion_tensor(camera: Any, traj_t_us: np.ndarray, traj_q: np.ndarray, H: int
         width = W - gaps[rows, g]
         ustart = np.floor(start).astype(np.int64) - margin
         ulen = np.ceil(width).astype(np.int64) + 2 * margin + 2
-        # poles inside the footprint: full width, box extended to the pole
-        for sign in (-1.0, 1.0):
+        for sign in (-1.0, 1.0):  # poles inside the footprint: full width, box extended to the pole
             dc = Rs[:, 1, :] * sign  # R^T (0, sign, 0)
             _, ok = camera.project(dc)
             ok = np.asarray(ok, dtype=bool)
@@ -183,23 +189,64 @@ def motion_tensor(camera: Any, traj_t_us: np.ndarray, traj_q: np.ndarray, H: int
                 vhi[ok] = H
         v0[s:s + 2048] = np.clip(vlo, 0, H)
         v1[s:s + 2048] = np.clip(vhi, 0, H)
-        ulen = np.minimum(ulen, W)
         u0[s:s + 2048] = np.mod(ustart, W)
-        ul[s:s + 2048] = ulen
-    # largest sensor-plane motion of one step (pinhole: |d px / dt| <= f |omega| (1 + r^2))
+        ul[s:s + 2048] = np.minimum(ulen, W)
+    return v0, v1, u0, ul
+
+
+def _edge_ramp(camera: Any, border: np.ndarray, omega: np.ndarray, dt: np.ndarray) -> float:
+    """Width (sensor px) of the border ramp: 1 + half the largest sensor-plane motion of one step.
+
+    Pinhole bound: ``|d px / dt| <= f |omega| (1 + r^2)`` with r the largest normalised border radius.
+    """
     r2 = float(np.max((border[:, 0] ** 2 + border[:, 1] ** 2) / np.maximum(border[:, 2], 0.1) ** 2))
     f = max(float(camera.fx), float(camera.fy))
     max_move = f * (1.0 + r2) * float(np.max(np.linalg.norm(omega, axis=-1) * dt))
-    edge = 1.0 + 0.5 * max_move
+    return 1.0 + 0.5 * max_move
+
+
+def _symmetric_tensor(Muu: np.ndarray, Muv: np.ndarray, Mvv: np.ndarray) -> np.ndarray:
+    """The H x W x 2 x 2 tensor of the three accumulated components."""
+    M = np.empty(Muu.shape + (2, 2))
+    M[..., 0, 0] = Muu
+    M[..., 0, 1] = Muv
+    M[..., 1, 0] = Muv
+    M[..., 1, 1] = Mvv
+    return M
+
+
+def motion_tensor(camera: Any, traj_t_us: np.ndarray, traj_q: np.ndarray, H: int, W: int,
+                  t_range_us: tuple[int, int], *, config: ContextConfig | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Motion tensor M (H x W x 2 x 2), coverage S (H x W) and the number of time steps used.
+
+    Time steps are placed so that the fastest footprint pixel moves at most ``max_step_px`` (latitudes
+    beyond ``acos(min_cos_lat)`` excepted) and no step is longer than ``max_step_s``; each step uses the
+    rotation at its mid time and the mean world-frame angular velocity over it, and visits only the
+    bounding box of the footprint (from the sensor border's projection, 2 px margin; the whole width when
+    a pole is inside).
+    """
+    from benchmark.metrics.reference_free import _kernels as K
+
+    config = config or ContextConfig()
+    t0, t1 = float(t_range_us[0]), float(t_range_us[1])
+    Muu, Muv, Mvv, S = (np.zeros((H, W)) for _ in range(4))
+    if not t1 > t0:
+        return np.zeros((H, W, 2, 2)), S, 0
+    # 1. step boundaries from the footprint's speed; 2. the steps that move
+    te = _step_edges(camera, traj_t_us, traj_q, t0, t1, W, config)
+    R, omega, dt = _moving_steps(traj_t_us, traj_q, te)
+    n = R.shape[0]
+    if n == 0:
+        return np.zeros((H, W, 2, 2)), S, 0
+    # 3. footprint boxes from the border (a sample every 2 sensor px; the 2-px box margin covers the rest)
+    border = _border_bearings(camera, 2.0)
+    v0, v1, u0, ul = _footprint_boxes(camera, R, border, H, W)
+    edge = _edge_ramp(camera, border, omega, dt)
     lut, lx0, ly0, linv = _lut(camera, pad_px=max(24.0, edge + 2.0))
     theta = ((np.arange(H) + 0.5) / H - 0.5) * math.pi
     phi = ((np.arange(W) + 0.5) / W - 0.5) * 2 * math.pi
     K.accumulate_motion(R, np.ascontiguousarray(omega), dt, v0, v1, u0, ul, np.sin(theta), np.cos(theta),
                         np.sin(phi), np.cos(phi), lut, lx0, ly0, linv, float(camera.fx), float(camera.fy),
                         edge, Muu, Muv, Mvv, S)
-    M = np.empty((H, W, 2, 2))
-    M[..., 0, 0] = Muu
-    M[..., 0, 1] = Muv
-    M[..., 1, 0] = Muv
-    M[..., 1, 1] = Mvv
-    return M, S, int(n)
+    return _symmetric_tensor(Muu, Muv, Mvv), S, int(n)
