@@ -35,27 +35,33 @@ __all__ = ["render_html", "choose_crop", "check_scenes", "check_data_dir", "DEFA
 
 DEFAULT_GRID_SCENES = 3
 
+#: Tables with more columns than this (a timing table with many stages) get smaller type and padding.
+_DENSE_COLUMNS = 9
+
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:1.5em;color:#222}
 h1{font-size:1.5em}h2{font-size:1.25em;margin-top:2em}h3{font-size:1.05em;margin-top:1.5em}
 table.lb{border-collapse:collapse;margin:.5em 0;font-size:.92em;max-width:100%}
-table.lb thead th{white-space:normal}
-table.lb th,table.lb td{padding:.3em .7em;border-bottom:1px solid #ddd;text-align:right;white-space:nowrap}
+table.lb th,table.lb td{padding:.3em .5em;border-bottom:1px solid #ddd;text-align:right;white-space:normal}
+table.lb td span.n{white-space:nowrap}
+table.lb.dense{font-size:.8em}table.lb.dense th,table.lb.dense td{padding:.25em .3em}
+table.lb th,table.lb td:first-child{overflow-wrap:break-word}
 table.lb th:first-child,table.lb td:first-child{text-align:left}
-table.lb thead th{border-bottom:2px solid #444;cursor:pointer;user-select:none}
+table.lb thead th{border-bottom:2px solid #444;cursor:pointer;user-select:none;vertical-align:bottom}
 table.lb thead th[aria-sort=ascending]::after{content:" \\25B2"}
 table.lb thead th[aria-sort=descending]::after{content:" \\25BC"}
 td.best{font-weight:bold;background:#eef6ee}
-ul.notes{font-size:.85em;color:#555}
+ul.notes{font-size:.85em;color:#555;overflow-wrap:anywhere}
 table.grid{border-collapse:collapse;table-layout:fixed;width:100%}table.grid td{vertical-align:top;padding:3px}
+table.grid th{font-size:.85em;vertical-align:bottom;padding:3px;overflow-wrap:anywhere}
 table.grid th:first-child,table.grid td:first-child{width:6em;overflow-wrap:anywhere}
 .scroll{overflow-x:auto}
 figure{margin:0;width:100%;max-width:480px}figure img{display:block;width:100%;image-rendering:pixelated}
 figure img.crop{margin-top:3px}
-figcaption{font-size:.78em;color:#444;text-align:center;white-space:normal}
-.meta{font-size:.8em;color:#666}
+figcaption{font-size:.78em;color:#444;text-align:center;white-space:normal;overflow-wrap:anywhere}
+.meta{font-size:.8em;color:#666;overflow-wrap:anywhere}
 div.ph{width:100%;max-width:480px;aspect-ratio:2/1;display:flex;align-items:center;justify-content:center;background:#f4f4f4;
-color:#a33;border:1px dashed #caa;font-size:.9em}
+color:#a33;border:1px dashed #caa;font-size:.9em;overflow-wrap:anywhere;text-align:center}
 """
 
 _JS = r"""
@@ -118,8 +124,28 @@ def table_id(t: Table) -> str:
     return f"t-{_slug(t.dataset)}-{_slug(t.split)}-{_slug(t.alignment)}-{_slug(t.key)}"
 
 
+def _breakable(text: str, after: str = "_-@+/") -> str:
+    """``text`` escaped, with a line-break opportunity after each of the characters ``after``.
+
+    Long stage names and run labels (``tracking_and_mapping``, ``e2pano-gtpose@gauge-none``) then wrap at
+    their parts instead of widening a column (or, in the grid's fixed layout, running into the next one),
+    and a column is never narrower than its longest part (no word cut in the middle).
+    """
+    return re.sub(f"([{re.escape(after)}])", r"\1<wbr>", html.escape(text))
+
+
+def _number_html(c: Cell) -> str:
+    """A cell's number; ``value ± std`` as two unbreakable parts, so a narrow column wraps before the ±."""
+    text = _num(c, " ± ")
+    if c.text is None and c.value is not None and c.std is not None and " ± " in text:
+        value, std = text.split(" ± ", 1)
+        return f'<span class="n">{html.escape(value)}</span> <span class="n">± {html.escape(std)}</span>'
+    return html.escape(text)
+
+
 def _cell_html(c: Cell) -> str:
-    text = html.escape(_num(c, " ± ")) + (" &dagger;" if c.mark else "") + (" &Dagger;" if c.partial else "")
+    # a run label breaks after - @ + (not _, nor the / of "2/3"); the text itself is unchanged
+    text = (_breakable(c.text, "-@+") if c.text is not None else _number_html(c)) + (" &dagger;" if c.mark else "") + (" &Dagger;" if c.partial else "")
     attrs = ""
     if c.value is not None:
         attrs += f' data-v="{c.value!r}"'
@@ -131,10 +157,11 @@ def _cell_html(c: Cell) -> str:
 def _table_html(t: Table) -> str:
     head = "".join(
         f'<th data-numeric="{int(c.numeric)}" data-better="{c.better or ""}" title="click to sort">'
-        f"{html.escape(_header_text(c, 'html'))}</th>" for c in t.columns)
+        f"{_breakable(_header_text(c, 'html'))}</th>" for c in t.columns)
     body = "\n".join("<tr>" + "".join(_cell_html(c) for c in row) + "</tr>" for row in t.rows)
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in t.notes)
-    return (f"<h3 title=\"{html.escape(t.heading)}\">{html.escape(t.title)}</h3>\n<div class=\"scroll\"><table class=\"lb sortable\" "
+    dense = " dense" if len(t.columns) > _DENSE_COLUMNS else ""  # many stages: smaller type to fit the window
+    return (f"<h3 title=\"{html.escape(t.heading)}\">{html.escape(t.title)}</h3>\n<div class=\"scroll\"><table class=\"lb sortable{dense}\" "
             f"id=\"{table_id(t)}\"><thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
             f"<ul class=\"notes\">{notes}</ul>")
 
@@ -285,7 +312,7 @@ def _grid_html(runs: list[Run], scenes: list[str] | None, data_dir: Path | None,
     if not chosen:
         return f"<p class=\"meta\">No reconstructions stored for the qualitative grid of {html.escape(ds)}.</p>"
     head = "<tr><th>scene</th><th>ground truth</th><th>events</th>" + "".join(
-        f"<th>{html.escape(r.label)}{' &dagger;' if r.uses_gt_poses else ''}</th>" for r in runs) + "</tr>"
+        f"<th>{_breakable(r.label)}{' &dagger;' if r.uses_gt_poses else ''}</th>" for r in runs) + "</tr>"
     rows = []
     for sid in chosen:
         gt, gt_mask = _gt_image(runs, sid, data_dir)

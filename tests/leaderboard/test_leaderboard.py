@@ -565,6 +565,82 @@ def test_html_page_fits_a_1280px_window(results, tmp_path):
     assert 1200 <= int(m.group(1)) <= 1280 and m.group(2) == "none", m.group(2)
 
 
+# labels and stage names as long as the real ones (a version tag, a gauge suffix, a checkpoint hash)
+_WIDE_LABELS = ["e2pano-gtpose@gauge-none", "cmax-slam+smt-mapping@ckpt-3f2a9c81", "e2vid-stitching@ckpt-77c0d1ee",
+                "epba-refined@gauge-trajectory", "emba-hierarchical-levels4", "accumulate-frames-baseline",
+                "cnn-small-distilled@builtin-cpu"]
+_WIDE_STAGES = ["event_loading_and_binning", "feature_extraction", "tracking_and_mapping_frontend",
+                "bundle_adjustment_solve", "panorama_blending", "rotation_estimation", "photometric_refinement"]
+
+
+def _wide_results(results: Path) -> Path:
+    """The fixture plus runs with long labels, each reporting every long-named stage (varying timings)."""
+    for k, label in enumerate(_WIDE_LABELS):
+        dst = results / "fix" / "test" / label
+        shutil.copytree(results / "fix" / "test" / "beta", dst)
+
+        def edit(s, k=k, label=label):
+            s["label"] = label
+            for j, rec in enumerate(s["per_scene"].values()):
+                if rec["status"] == "ok":
+                    rec["timings"]["stages"] = {st: 1234.5678 / (10 ** ((i + k + j) % 7)) + 0.0123 * j
+                                                for i, st in enumerate(_WIDE_STAGES)}
+        _edit_summary(results, label, edit)
+    return results
+
+
+_LAYOUT = """<script>(function(){
+  function textBox(el){  // the union of the rectangles the element's text occupies
+    var r = document.createRange(); r.selectNodeContents(el);
+    var rs = Array.prototype.slice.call(r.getClientRects()).filter(function(b){ return b.width > 0; });
+    if (!rs.length) return null;
+    return {left: Math.min.apply(null, rs.map(function(b){ return b.left; })),
+            right: Math.max.apply(null, rs.map(function(b){ return b.right; })),
+            top: Math.min.apply(null, rs.map(function(b){ return b.top; })),
+            bottom: Math.max.apply(null, rs.map(function(b){ return b.bottom; }))};
+  }
+  var vw = document.documentElement.clientWidth, bad = [];
+  document.querySelectorAll('table, .scroll, ul.notes, figure, figcaption').forEach(function(el){
+    var r = el.getBoundingClientRect();
+    if (r.right > vw + 1 || el.scrollWidth > el.clientWidth + 1)
+      bad.push('wide:' + (el.id || el.className || el.tagName) + ':' + Math.round(r.right) + '/' + el.scrollWidth);
+  });
+  if (document.documentElement.scrollWidth > vw + 1) bad.push('page:' + document.documentElement.scrollWidth);
+  document.querySelectorAll('table.grid tr:first-child').forEach(function(tr){
+    var boxes = Array.prototype.map.call(tr.cells, function(th){ return [th, th.getBoundingClientRect(), textBox(th)]; });
+    boxes.forEach(function(b, i){
+      var cell = b[1], txt = b[2];
+      if (txt && (txt.left < cell.left - 0.5 || txt.right > cell.right + 0.5))
+        bad.push('title-outside-cell:' + i + ':' + b[0].textContent);
+      var next = boxes[i + 1];
+      if (txt && next && next[2] && txt.right > next[2].left + 0.5 && txt.bottom > next[2].top && next[2].bottom > txt.top)
+        bad.push('titles-overlap:' + i + ':' + b[0].textContent);
+    });
+  });
+  document.body.setAttribute('data-vw', String(vw));
+  document.body.setAttribute('data-bad', bad.join(' | ') || 'none');
+})();</script>"""
+
+
+@pytest.mark.parametrize("width", [1280, 1400])
+def test_wide_leaderboard_fits_the_window_and_grid_titles_do_not_overlap(results, tmp_path, width):
+    """Many runs with long labels and long stage names: the timing table wraps instead of scrolling sideways,
+    every table, grid and caption fits the viewport, and the grid's column titles stay inside their cells."""
+    runs = load_runs([_wide_results(results)])
+    page = render_html(runs, scenes=["s1"])
+    out = tmp_path / "lb.html"
+    out.write_text(page.replace("</body>", _LAYOUT + "</body>"), encoding="utf-8")
+    proc = subprocess.run([_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}",
+                           f"--window-size={width},900", "--dump-dom", out.as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    m = re.search(r'data-vw="(\d+)"[^>]*data-bad="([^"]*)"', proc.stdout)
+    assert m, proc.stderr[-2000:]
+    assert width - 80 <= int(m.group(1)) <= width and m.group(2) == "none", m.group(2)
+    timing = re.search(r'<table[^>]*id="t-fix-test-none-timing".*?</table>', proc.stdout, re.S).group(0)
+    text = timing.replace("<wbr>", "")  # the break hints change no text
+    assert "tracking_and_mapping_frontend" in text and "e2pano-gtpose@gauge-none" in text
+
+
 def test_timing_cells_print_three_significant_digits():
     from leaderboard.tables import Cell, _clip, _num
 
