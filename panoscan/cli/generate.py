@@ -3,7 +3,9 @@
 Presets: ``paper`` (4370 scenes, test 50, val 10 %, dvxplorer, mixed scans at 10-30 deg/s, threshold
 diversity, procedural worlds, GT 512 x 1024), ``quick`` (a few scenes in minutes: ``make demo``) and ``tiny``
 (seconds, for tests). Options given on the command line replace the preset's values. Rerunning the same
-command resumes: complete scenes are kept, partial ones redone. Exit code 1 when any scene failed.
+command resumes: complete scenes are kept, partial ones redone. A run whose estimated size exceeds the free
+space of --out's filesystem is refused before its first scene (--force overrides). Exit code 1 when any
+scene failed.
 
 Examples:
   panoscan generate --out data/panoscan --preset paper --workers 2
@@ -20,7 +22,6 @@ import dataclasses
 import json
 import sys
 import tempfile
-import time
 from collections.abc import Iterator
 
 from panoscan.cli._out import emit, say, table
@@ -77,7 +78,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
     p.add_argument("--scheduler", help="Dask scheduler address, or local:K for a LocalCluster of K workers")
     p.add_argument("--dry-run", action="store_true",
-                   help="calibrate on one small scene and print the estimated time and disk size")
+                   help="calibrate on cuts of scene 0 (in CPU time) and print the estimated time and disk size, "
+                        "with their expected ranges")
+    p.add_argument("--force", action="store_true",
+                   help="generate even when the estimated disk size exceeds the free space of --out's filesystem "
+                        "(refused by default, before any scene is made)")
     p.add_argument("--profile", action="store_true", help="print the per-stage cost per scene at the end")
 
 
@@ -135,18 +140,24 @@ def _parse_value(text: str):  # noqa: ANN202
 def run(args: argparse.Namespace) -> int:
     """Generate, resume, or estimate a dataset."""
     from panoscan.pipeline.execution import Executor
-    from panoscan.pipeline.generate import generate, pending_indices
+    from panoscan.pipeline.generate import generate
 
     cfg = _config(args)
     executor = Executor(workers=args.workers, scheduler=args.scheduler)
     command = "panoscan " + " ".join(getattr(args, "argv", []) or [])
     if args.dry_run:
         return _dry_run(args, cfg, executor)
-    pending_indices(cfg, args.out)  # refuses a folder it cannot take before anything is printed or written
-    say(args, f"generating {cfg.n} scenes into {args.out} (preset {args.preset}, source {cfg.source}, "
-              f"sensor {cfg.sensor}, scan {cfg.scan}, renderer {cfg.renderer}){getattr(args, 'test_note', '')}")
+
+    def start(disk) -> None:  # noqa: ANN001 - a DiskEstimate; every check has passed, nothing is written yet
+        say(args, f"generating {cfg.n} scenes into {args.out} (preset {args.preset}, source {cfg.source}, "
+                  f"sensor {cfg.sensor}, scan {cfg.scan}, renderer {cfg.renderer}){getattr(args, 'test_note', '')}"
+                  + (f"; ~{_size(disk.total)} to write ({disk.how})" if disk.scenes else ""))
+
+    # generate refuses a folder it cannot take, or a run that does not fit on its disk (unless --force),
+    # before it calls start or writes anything
     report = generate(cfg, args.out, executor=executor, progress=not (args.quiet or args.json), command=command,
-                      splits=getattr(args, "only_split", None), preset=args.preset)
+                      splits=getattr(args, "only_split", None), preset=args.preset, force=args.force,
+                      on_start=start)
     recs = [r for r in report.manifest["scenes"].values() if r.get("scene_id") in set(report.done)]
     data = {"out": str(report.out_dir), "done": len(report.done), "skipped": len(report.skipped),
             "failed": report.failed, "redone": report.redone, "seconds": report.seconds,
@@ -225,9 +236,15 @@ def _kernel_builds() -> Iterator[dict]:
 
 
 def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
-    import numpy as np
-
-    from panoscan.pipeline.generate import iter_expected_frames, make_scene, pending_indices
+    """Calibrate on scene 0 and print the time and disk estimate (panoscan.pipeline.generate_estimate)."""
+    from panoscan.pipeline.generate import make_scene, pending_indices
+    from panoscan.pipeline.generate_estimate import (
+        SAMPLE_SCANS_DRY_RUN,
+        calibrate,
+        dry_run_estimate,
+        sample_indices,
+        scan_statistics,
+    )
 
     pending = pending_indices(cfg, args.out)
     if not pending:
@@ -238,59 +255,45 @@ def _dry_run(args: argparse.Namespace, cfg, executor) -> int:  # noqa: ANN001
     threads = worker_threads(k) if k > 1 else None  # what each of k local tasks gets (None: all of them)
     limited = threads_limited(threads) if threads else contextlib.nullcontext()
     with tempfile.TemporaryDirectory(prefix="panoscan-dryrun-") as tmp, limited:
-        full = next(iter_expected_frames(cfg, [0]))
-        n_a = max(2, min(full, 240))
-        n_b = max(1, n_a // 2)
-        t0 = time.perf_counter()
-        with _kernel_builds() as kernels:  # a warm-up cut: the panorama (kept for the cuts) and first calls
-            rec_w = make_scene(cfg, 0, tmp, max_frames=max(1, n_b // 4))
-        rec_b = make_scene(cfg, 0, tmp, max_frames=n_b)
-        rec_a = make_scene(cfg, 0, tmp, max_frames=n_a)
-        calib_s = time.perf_counter() - t0
-    per_frame_keys = ("render", "simulate", "write")
-
-    def frame_cost(rec: dict) -> float:
-        return sum(rec["timings"].get(k, 0.0) for k in per_frame_keys)
-
-    df = max(rec_a["frames"] - rec_b["frames"], 1)
-    s_frame = max((frame_cost(rec_a) - frame_cost(rec_b)) / df, frame_cost(rec_a) / rec_a["frames"] * 0.5)
-    # per-scene stages from the last cut, but the panorama's cost from the warm-up (the cuts reuse it); the
-    # per-frame cost from the two timed cuts, both past the first calls (kernel loads, first-touch memory)
-    fixed = {name: v for name, v in rec_a["timings"].items() if name not in per_frame_keys and name != "setup"}
-    fixed["source"] = max(r["timings"].get("source", 0.0) for r in (rec_w, rec_b, rec_a))
-    s_fixed = sum(fixed.values())
-    b_frame = max((rec_a["bytes"] - rec_b["bytes"]) / df, 0.0)
-    b_fixed = max(rec_a["bytes"] - b_frame * rec_a["frames"], 0.0)
+        cal = calibrate(cfg, tmp, threads=threads or current_threads(), make_scene=make_scene, kernels=_kernel_builds)
+    frames, _ = scan_statistics(cfg, sample_indices(pending, SAMPLE_SCANS_DRY_RUN))
+    est = dry_run_estimate(cal, frames, len(pending), k)
+    data = {"n": cfg.n, **est}
     m = len(pending)
-    sample = sorted({pending[i] for i in np.linspace(0, m - 1, num=min(m, 64)).astype(int).tolist()})
-    frames = np.array(list(iter_expected_frames(cfg, sample)), dtype=float)
-    mean_frames = float(frames.mean())
-    per_scene_s = s_fixed + s_frame * mean_frames
-    per_scene_b = b_fixed + b_frame * mean_frames
-    total_s = per_scene_s * m / k
-    data = {
-        "n": cfg.n, "pending": m, "parallel_tasks": k, "calibration_seconds": calib_s,
-        "frames_per_scene_mean": mean_frames, "seconds_per_frame": s_frame, "fixed_seconds_per_scene": s_fixed,
-        "seconds_per_scene": per_scene_s, "bytes_per_scene": per_scene_b,
-        "estimated_seconds": total_s, "estimated_bytes": per_scene_b * m,
-        "calibration_stages": rec_a["timings"], "calibration_stages_first": rec_w["timings"],
-        "calibration_threads": threads or current_threads(),
-        "source_seconds_per_scene": fixed["source"], "kernels": kernels or None,
-    }
-    where = (f"calibrated in this process with the {threads} thread(s) each of the {k} tasks gets here; tasks "
-             "running at once also share memory bandwidth, so treat it as a lower bound") if threads else (
-             "calibrated with all of this machine's threads in one process" + (
-                 "; parallel tasks share cores, so treat it as a lower bound" if k > 1 else ""))
-    text = "\n".join([
-        f"calibrated on scene 0 ({rec_b['frames']} and {rec_a['frames']} of its {full} frames, after a "
-        f"{rec_w['frames']}-frame warm-up) in {calib_s:.1f} s",
-        f"per scene: {mean_frames:.0f} frames x {s_frame * 1e3:.2f} ms + {s_fixed:.2f} s fixed (panorama "
-        f"{fixed['source']:.2f} s) = {per_scene_s:.1f} s of one task, {_size(per_scene_b)}",
+    if threads:
+        where = (f"each of the {k} tasks on a core of its own, calibrated with the {threads} thread(s) each gets "
+                 "here; tasks running at once also share memory bandwidth")
+    else:
+        where = "each task on a core of its own" + (
+            f"; its {cal.threads} threads make a task faster where they scale, at best "
+            f"{_duration(est['estimated_seconds'] / cal.threads)}" if cal.threads > 1 else "")
+    if k > cal.cores:
+        where += f"; {k} tasks on {cal.cores} cores take longer"
+    lo_s, hi_s = est["seconds_per_scene_range"]
+    lo_b, hi_b = est["bytes_per_scene_range"]
+    lines = [
+        f"calibrated on scene 0 ({cal.short['frames']} and {cal.long['frames']} of its {cal.full_frames} frames, "
+        f"after a {cal.warmup['frames']}-frame warm-up): {cal.cpu_seconds:.1f} CPU-s ({cal.wall_seconds:.1f} s wall)",
+        f"per scene: {est['frames_per_scene_mean']:.0f} frames (mean of {len(frames)} planned scans) x "
+        f"{est['seconds_per_frame'] * 1e3:.2f} CPU-ms + {est['fixed_seconds_per_scene']:.2f} CPU-s fixed (panorama "
+        f"{est['source_seconds_per_scene']:.2f}) = {est['seconds_per_scene']:.1f} CPU-s ({lo_s:.1f}-{hi_s:.1f}); "
+        f"{est['events_per_scene'] / 1e6:.2f} M events x {est['bytes_per_event']:.2f} B = "
+        f"{_size(est['bytes_per_scene'])} ({_size(lo_b)}-{_size(hi_b)})",
         (f"estimate for {cfg.n} scenes" if m == cfg.n else
          f"estimate for the {m} of {cfg.n} scenes not yet complete in {args.out}") +
-        f" on {k} parallel task(s): {_duration(total_s)}, {_size(per_scene_b * m)} ({where})",
-    ] + _kernel_note(kernels))
-    emit(args, data, text)
+        f" on {k} parallel task(s): {_duration(est['estimated_seconds'])} "
+        f"({_duration(est['estimated_seconds_range'][0])}-{_duration(est['estimated_seconds_range'][1])}), "
+        f"{_size(est['estimated_bytes'])} ({_size(est['estimated_bytes_range'][0])}-"
+        f"{_size(est['estimated_bytes_range'][1])}) ({where})",
+        "how: CPU time (not wall time) of the cuts; per-frame CPU and events scaled to the frames the scenes to "
+        "make plan; ranges: the cuts' first and later frames' rates, and for one scene the 10th-90th percentile "
+        "of the planned frames",
+    ] + _kernel_note(cal.kernels)
+    if est["busy"]:  # in the text, and on stderr beside --json (whose "busy" field holds it too)
+        lines.append(f"WARNING: {est['busy']}")
+        if args.json:
+            print(f"WARNING: {est['busy']}", file=sys.stderr)
+    emit(args, data, "\n".join(lines))
     return 0
 
 
@@ -318,7 +321,6 @@ def _duration(seconds: float) -> str:
 
 
 def _size(n_bytes: float) -> str:
-    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
-        if n_bytes >= scale:
-            return f"{n_bytes / scale:.2f} {unit}"
-    return f"{n_bytes:.0f} B"
+    from panoscan.pipeline.generate_estimate import format_bytes
+
+    return format_bytes(n_bytes)

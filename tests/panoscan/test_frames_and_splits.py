@@ -11,6 +11,7 @@ import pytest
 from panoscan.errors import PanoScanError
 from panoscan.format import Scene as SceneFile
 from panoscan.pipeline import generate as gen
+from panoscan.pipeline import generate_scene
 
 
 def _tiny(**kw):
@@ -70,7 +71,7 @@ def test_frames_are_stored_relative_to_white(tmp_path, monkeypatch):
     gen.make_scene(base, 0, tmp_path / "ref")
     gen.make_scene(dataclasses.replace(base, white_level=4.0), 0, tmp_path / "wl4")
 
-    real_source = gen._source
+    real_source = generate_scene._source
 
     class Brighter:  # the same scene in other units: luminance and Y_white x 5 (an HDR source's kind)
         def __init__(self, src):
@@ -87,8 +88,8 @@ def test_frames_are_stored_relative_to_white(tmp_path, monkeypatch):
             return dataclasses.replace(p, luminance=np.asarray(p.luminance) * np.float32(5.0),
                                        y_white=float(p.y_white) * 5.0)
 
-    monkeypatch.setattr(gen, "_source", lambda cfg: Brighter(real_source(cfg)))
-    monkeypatch.setattr(gen, "_CACHE", {})
+    monkeypatch.setattr(generate_scene, "_source", lambda cfg: Brighter(real_source(cfg)))
+    monkeypatch.setattr(generate_scene, "_CACHE", {})
     gen.make_scene(base, 0, tmp_path / "x5")
     frames = {}
     for name in ("ref", "wl4", "x5"):

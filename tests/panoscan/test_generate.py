@@ -577,7 +577,7 @@ def test_bad_names_fail_before_anything_is_written(tmp_path, capsys):
 
 
 def test_config_hash_covers_the_defaults_of_the_parts(tiny_dataset, monkeypatch, capsys):
-    import panoscan.pipeline.generate as gen
+    import panoscan.pipeline.generate_scene as gen
     from renderers.remap import RemapConfig
     from simulator import SimulatorConfig
 
@@ -603,7 +603,7 @@ def test_sources_that_render_in_part_get_the_band_the_scan_sees():
 
     from panoscan.errors import PanoScanError
     from panoscan.geometry import Camera, view_extent
-    from panoscan.pipeline.generate import VISIBLE_MARGIN, _check_full_rows, _visible_hint
+    from panoscan.pipeline.generate_scene import VISIBLE_MARGIN, _check_full_rows, _visible_hint
     from panoscan.trajectories import sample_scan
 
     class Partial:

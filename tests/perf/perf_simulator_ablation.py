@@ -45,14 +45,15 @@ ABLATIONS: dict[str, dict[str, float]] = {
 def scene_clip(source: str, index: int, start: int, n: int) -> tuple[np.ndarray, np.ndarray, object]:
     """Frames ``start .. start + n`` of scene ``index`` as ``generate`` renders them, their times, its config."""
     from panoscan.pipeline import generate as G
+    from panoscan.pipeline import generate_scene as S
     from renderers.sampling import plan_render_times
 
     cfg = G.preset_config("paper", n=1, n_test=0, scan="yaw-sweep", source=source,
                           scan_overrides={"speed_dps": [20, 20], "yaw_extent_deg": [360, 360]})
     seeds = G.scene_seeds(cfg.seed, index)
-    src, renderer, camera = G._source(cfg), G._renderer(cfg), G.resolve_sensor(cfg.sensor)
+    src, renderer, camera = S._source(cfg), S._renderer(cfg), G.resolve_sensor(cfg.sensor)
     traj = G.draw_scan(cfg, seeds["scan"])
-    _, _, scaled = G._scene_panorama(cfg, src, camera, traj, index, seeds["source"])
+    _, _, scaled = S._scene_panorama(cfg, src, camera, traj, index, seeds["source"])
     times = plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)
     t = times[start:start + n]
     if len(t) < 2 * CHUNK:
