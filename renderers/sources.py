@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from panoscan.errors import MissingDependencyError, PanoScanError
-from renderers.panorama import Panorama
+from renderers.panorama import Panorama, check_scene_source
 
 __all__ = ["FolderSource", "open_source", "read_panorama", "PANORAMA_EXTENSIONS"]
 
@@ -179,6 +179,7 @@ class FolderSource:
 
     name = "folder"
     requires: tuple[str, ...] = ()
+    accepts_visible = False  # a file is read whole
     Config = FolderConfig
 
     def __init__(self, path: str | Path | FolderConfig | None = None, *, config: FolderConfig | None = None,
@@ -286,7 +287,8 @@ def open_source(spec: str, **config: Any) -> Any:
 
     Raises:
         UnknownNameError: NAME is not registered.
-        PanoScanError: the spec is empty, or ``folder`` has no path.
+        PanoScanError: the spec is empty, ``folder`` has no path, or the object the name makes is no scene
+            source (:func:`renderers.panorama.check_scene_source`).
     """
     from panoscan import registry
 
@@ -296,8 +298,8 @@ def open_source(spec: str, **config: Any) -> Any:
     name, sep, arg = spec.partition(":")
     name = name.strip().lower()
     cls = registry.get("scenes", name)
-    if sep and arg:
-        return cls(arg, **config)
-    if sep:
+    if sep and not arg:
         raise PanoScanError(f"--source {spec!r}: nothing after ':' (expected {name}:ARG)")
-    return cls(**config)
+    source = cls(arg, **config) if sep else cls(**config)
+    check_scene_source(source, f"--source {spec!r}:")
+    return source

@@ -112,6 +112,7 @@ class SyntheticSource:
 
     name = "synthetic"
     requires: tuple[str, ...] = ()
+    accepts_visible = False  # cheap: always rendered whole
     Config = SyntheticConfig
 
     def __init__(self, config: SyntheticConfig | None = None, **overrides: object) -> None:

@@ -226,6 +226,8 @@ class ProceduralSource:
 
     name = "procedural"
     requires: tuple[str, ...] = ("mitsuba",)
+    #: :meth:`panorama` renders the rows around ``visible`` in full, the rest as a cheap preview.
+    accepts_visible = True
     Config = ProceduralConfig
 
     def __init__(self, config: ProceduralConfig | None = None, **overrides: Any) -> None:
