@@ -192,6 +192,124 @@ def _call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> tuple[Any, list[
     return value, list(caught)
 
 
+def _gauge_skipped_reason(gauge: str, recon: Reconstruction, uses_gt_poses: bool) -> str:
+    """Why gauge alignment does not apply (recorded as the scene's ``gauge`` reason)."""
+    return ("--gauge none" if gauge == "none" else "no trajectory returned" if recon.trajectory is None
+            else "the method uses ground-truth poses" if uses_gt_poses else "the scene has no ground-truth poses")
+
+
+class _SceneInputs:
+    """What the metrics of one scene share, each computed once on first use.
+
+    The gauge-framed luma and mask (or the fit's error, raised again for every metric that needs them), the
+    ground truth, the alignment-corrected luma of the full-reference metrics, and the GT trajectory. Lazy so
+    that a scene whose metrics need none of them (e.g. trajectory metrics only) never reads or fits them.
+    """
+
+    def __init__(self, recon: Reconstruction, scene_file: Any, alignment: str, applies: bool,
+                 info_out: dict[str, Any]) -> None:
+        self.recon, self.scene_file, self.alignment, self.applies = recon, scene_file, alignment, applies
+        self.info_out = info_out
+        self._framed: dict[str, Any] = {}
+        self._gt: tuple[np.ndarray, np.ndarray] | None = None
+        self._aligned: np.ndarray | None = None
+        self._ref_traj: Any = None
+
+    def in_gt_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """The reconstruction's (luma, mask) in the ground-truth frame (as returned when the gauge is off)."""
+        from benchmark.gauge import align_to_gt
+
+        if not self.applies:
+            return self.recon.luma, self.recon.mask
+        framed = self._framed
+        if not framed:
+            try:
+                luma, mask, fit = align_to_gt(self.recon.luma, self.recon.mask, self.recon.trajectory,
+                                              self.scene_file.trajectory)
+                framed["value"] = (luma, mask)
+                self.info_out["gauge"] = fit.to_dict()
+            except Exception as exc:  # every metric that needs the frame records it
+                framed["error"] = PanoScanError(f"gauge alignment failed: {type(exc).__name__}: {exc}")
+                self.info_out["gauge"] = {"mode": "trajectory", "error": str(framed["error"])}
+        if "error" in framed:
+            raise framed["error"]
+        return framed["value"]
+
+    def gt(self) -> tuple[np.ndarray, np.ndarray]:
+        """The scene's (GT luma float32, GT mask bool)."""
+        if self._gt is None:
+            self._gt = (np.asarray(self.scene_file.gt_luma, dtype=np.float32),
+                        np.asarray(self.scene_file.gt_mask).astype(bool))
+        return self._gt
+
+    def aligned(self, luma: np.ndarray, gt_luma: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """``luma`` after the ``alignment`` mode's fit to the GT (the first call's; its record in ``info_out``)."""
+        if self._aligned is None:
+            self._aligned = luma
+            if self.alignment != "none":
+                from benchmark.metrics.full_reference import align
+
+                out = align(luma, gt_luma, mask, self.alignment)
+                out, align_info = out if isinstance(out, tuple) else (out, {"mode": self.alignment})
+                self._aligned = np.clip(np.asarray(out, dtype=np.float32), 0.0, 1.0)
+                self.info_out["alignment"] = align_info
+        return self._aligned
+
+    def ref_traj(self) -> Any:
+        """The scene's ground-truth (t, q)."""
+        if self._ref_traj is None:
+            self._ref_traj = self.scene_file.trajectory
+        return self._ref_traj
+
+
+def _run_metric(name: str, metric: Any, recon: Reconstruction, info: SceneInfo, inputs: _SceneInputs,
+                contexts: ContextCache, explicit: bool) -> tuple[Any, list[Any]] | None:
+    """(value, warnings) of one metric on the scene, or None when the metric does not apply to it."""
+    kind = str(metric.kind)
+    if kind == "full_reference":
+        if not info.has_gt:
+            return None
+        gt_luma, gt_mask = inputs.gt()
+        luma, rmask = inputs.in_gt_frame()
+        mask = gt_mask & rmask
+        if not mask.any():
+            raise PanoScanError("the ground-truth mask and the method's mask do not overlap"
+                                + (" after gauge alignment" if inputs.applies else ""))
+        return _call(metric.fn, inputs.aligned(luma, gt_luma, mask), gt_luma, mask=mask)
+    if kind == "reference_free":
+        if not (info.real or explicit) or info.poses == "none":
+            return None  # synthetic scenes unless asked; never without poses to map the events
+        ctx = contexts.get(info.path, info.pano_shape)
+        luma, rmask = inputs.in_gt_frame()  # the events are mapped with the scene's stored poses
+        return _call(metric.fn, luma, ctx, mask=rmask)
+    if kind == "trajectory":
+        if recon.trajectory is None or not info.has_gt_poses:
+            return None
+        ref = inputs.ref_traj()
+        return _call(metric.fn, recon.trajectory[0], recon.trajectory[1], ref[0], ref[1])
+    raise PanoScanError(f"metric {name!r} has unknown kind {kind!r} (known: full_reference, "
+                        "reference_free, trajectory)")
+
+
+def _checked_value(name: str, value: Any, caught: list[Any]) -> float | str | None:
+    """A metric's stored value: a float, ``"inf"`` / ``"-inf"``, or None when undefined (NaN + MetricWarning).
+
+    Raises:
+        PanoScanError: NaN without a ``MetricWarning`` saying why (a bug in the metric, recorded as a failure).
+    """
+    from benchmark.metrics.full_reference import MetricWarning
+
+    value = float(value)
+    if math.isnan(value) and any(issubclass(w.category, MetricWarning) for w in caught):
+        return None  # undefined on this input, with its reason: a result
+    if math.isnan(value):
+        why = f" ({'; '.join(str(w.message) for w in caught)})" if caught else ""
+        raise PanoScanError(f"metric {name!r} returned NaN without a MetricWarning saying why{why}")
+    # +-inf is a value (PSNR of identical images is +inf by definition): JSON has no inf, so it is
+    # stored as the string "inf" / "-inf", which float() reads back
+    return value if math.isfinite(value) else ("inf" if value > 0 else "-inf")
+
+
 def score_reconstruction(recon: Reconstruction, scene_file: Any, info: SceneInfo, metrics: dict[str, Any],
                          alignment: str, explicit: bool, contexts: ContextCache | None = None,
                          info_out: dict[str, Any] | None = None, *, gauge: str = "trajectory",
@@ -225,93 +343,29 @@ def score_reconstruction(recon: Reconstruction, scene_file: Any, info: SceneInfo
         its reason in ``info_out["undefined"]``, not a failure. Metrics that do not apply to the scene (no
         ground truth, no trajectory, synthetic scene for a reference-free metric) are absent from all.
     """
-    from benchmark.gauge import align_to_gt, gauge_applies
+    from benchmark.gauge import gauge_applies
     from benchmark.metrics.full_reference import MetricWarning
 
     info_out = info_out if info_out is not None else {}
     applies = gauge_applies(gauge, has_trajectory=recon.trajectory is not None, uses_gt_poses=uses_gt_poses,
                             has_gt_poses=info.has_gt_poses)
     if not applies:
-        why = ("--gauge none" if gauge == "none" else "no trajectory returned" if recon.trajectory is None
-               else "the method uses ground-truth poses" if uses_gt_poses else "the scene has no ground-truth poses")
-        info_out["gauge"] = {"mode": "none", "reason": why}
-    framed: dict[str, Any] = {}  # the luma and mask in the ground-truth frame, or the fit's error, once
-
-    def in_gt_frame() -> tuple[np.ndarray, np.ndarray]:
-        if not applies:
-            return recon.luma, recon.mask
-        if not framed:
-            try:
-                luma, mask, fit = align_to_gt(recon.luma, recon.mask, recon.trajectory, scene_file.trajectory)
-                framed["value"] = (luma, mask)
-                info_out["gauge"] = fit.to_dict()
-            except Exception as exc:  # every metric that needs the frame records it
-                framed["error"] = PanoScanError(f"gauge alignment failed: {type(exc).__name__}: {exc}")
-                info_out["gauge"] = {"mode": "trajectory", "error": str(framed["error"])}
-        if "error" in framed:
-            raise framed["error"]
-        return framed["value"]
+        info_out["gauge"] = {"mode": "none", "reason": _gauge_skipped_reason(gauge, recon, uses_gt_poses)}
+    inputs = _SceneInputs(recon, scene_file, alignment, applies, info_out)
     contexts = contexts or ContextCache()
     values: dict[str, float | None] = {}
     errors: dict[str, str] = {}
     undefined: dict[str, str] = {}
     info_out["undefined"] = undefined
-    gt: tuple[np.ndarray, np.ndarray] | None = None
-    aligned: np.ndarray | None = None
-    ref_traj: Any = None
-
     for name, metric in metrics.items():
-        kind = str(metric.kind)
         try:
-            if kind == "full_reference":
-                if not info.has_gt:
-                    continue
-                if gt is None:
-                    gt = (np.asarray(scene_file.gt_luma, dtype=np.float32),
-                          np.asarray(scene_file.gt_mask).astype(bool))
-                luma, rmask = in_gt_frame()
-                mask = gt[1] & rmask
-                if not mask.any():
-                    raise PanoScanError("the ground-truth mask and the method's mask do not overlap"
-                                        + (" after gauge alignment" if applies else ""))
-                if aligned is None:
-                    aligned = luma
-                    if alignment != "none":
-                        from benchmark.metrics.full_reference import align
-
-                        out = align(luma, gt[0], mask, alignment)
-                        out, align_info = out if isinstance(out, tuple) else (out, {"mode": alignment})
-                        aligned = np.clip(np.asarray(out, dtype=np.float32), 0.0, 1.0)
-                        info_out["alignment"] = align_info
-                value = _call(metric.fn, aligned, gt[0], mask=mask)
-            elif kind == "reference_free":
-                if not (info.real or explicit) or info.poses == "none":
-                    continue  # synthetic scenes unless asked; never without poses to map the events
-                ctx = contexts.get(info.path, info.pano_shape)
-                luma, rmask = in_gt_frame()  # the events are mapped with the scene's stored poses
-                value = _call(metric.fn, luma, ctx, mask=rmask)
-            elif kind == "trajectory":
-                if recon.trajectory is None or not info.has_gt_poses:
-                    continue
-                if ref_traj is None:
-                    ref_traj = scene_file.trajectory
-                value = _call(metric.fn, recon.trajectory[0], recon.trajectory[1], ref_traj[0], ref_traj[1])
-            else:
-                raise PanoScanError(f"metric {name!r} has unknown kind {kind!r} (known: full_reference, "
-                                    "reference_free, trajectory)")
-            value, caught = value
-            value = float(value)
-            reasons = [str(w.message) for w in caught if issubclass(w.category, MetricWarning)]
-            if math.isnan(value) and reasons:  # undefined on this input, with its reason: a result
-                values[name] = None
-                undefined[name] = "; ".join(reasons)
+            result = _run_metric(name, metric, recon, info, inputs, contexts, explicit)
+            if result is None:
                 continue
-            if math.isnan(value):
-                why = f" ({'; '.join(str(w.message) for w in caught)})" if caught else ""
-                raise PanoScanError(f"metric {name!r} returned NaN without a MetricWarning saying why{why}")
-            # +-inf is a value (PSNR of identical images is +inf by definition): JSON has no inf, so it is
-            # stored as the string "inf" / "-inf", which float() reads back
-            values[name] = value if math.isfinite(value) else ("inf" if value > 0 else "-inf")
+            value, caught = result
+            values[name] = _checked_value(name, value, caught)
+            if values[name] is None:
+                undefined[name] = "; ".join(str(w.message) for w in caught if issubclass(w.category, MetricWarning))
         except Exception as exc:  # a failing metric is recorded, never silently dropped
             values[name] = None
             errors[name] = f"{type(exc).__name__}: {exc}"
