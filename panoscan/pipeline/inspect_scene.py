@@ -7,7 +7,8 @@ what it needs:
 - the event-count panorama: events mapped to the sphere with the stored trajectory and calibration (it
   must line up with the GT luma's edges); for files without ground truth (real captures, events-only
   files) also a crop around the events;
-- the events in sensor coordinates: event count (log scale) and positive (red) / negative (blue) events;
+- the events in sensor coordinates: event count (log scale) and net polarity (positive minus negative
+  events, blue - white - red, zero white);
 - the event rate over time (all, positive, negative);
 - stored frames;
 - the trajectory (yaw, pitch, roll).
@@ -26,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["scene_contact_sheet", "sensor_event_images", "event_rate"]
+__all__ = ["scene_contact_sheet", "sensor_event_images", "event_rate", "net_polarity_image"]
 
 #: Panorama shape for the sphere panel of a file with a trajectory but no GT and no ``pano_shape``.
 _FALLBACK_PANO = (256, 512)
@@ -37,11 +38,21 @@ def _to_u8(img: np.ndarray) -> np.ndarray:
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
+    """``img`` under a dark bar with ``text``; the font scales with the tile's width and the text fits it.
+
+    A full-width panel (1024 px) gets the 0.5 font and a 26-px bar; narrower tiles (the frames of a sheet,
+    small ``width``) a proportionally smaller font, shrunk further or cut with ``...`` if it would overflow.
+    """
     import cv2
 
+    from panoscan.pipeline.contact_sheet import fit_text
+
     out = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
-    bar = np.full((26, out.shape[1], 3), 30, np.uint8)
-    cv2.putText(bar, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (235, 235, 235), 1, cv2.LINE_AA)
+    width = out.shape[1]
+    text, scale = fit_text(text, width, min(0.5, max(0.3, 0.5 * width / 640)), pad=6)
+    k = scale / 0.5
+    bar = np.full((max(12, round(26 * k)), width, 3), 30, np.uint8)
+    cv2.putText(bar, text, (6, round(18 * k)), cv2.FONT_HERSHEY_SIMPLEX, scale, (235, 235, 235), 1, cv2.LINE_AA)
     return np.vstack([bar, out])
 
 
@@ -65,6 +76,10 @@ _COLORS = {"yaw": (200, 80, 30), "pitch": (40, 150, 40), "roll": (40, 40, 200),
            "all": (40, 40, 40), "positive": (40, 40, 200), "negative": (200, 80, 30)}
 
 
+#: Rows below a plot's frame that its lowest tick label reaches (its text is centred 4 rows below the frame).
+_TICK_ROWS = 6
+
+
 def _plot_bands(t_s: np.ndarray, series: dict[str, np.ndarray], width: int, height: int,
                 unit: str = "deg") -> np.ndarray:
     """One band per series, each on its own axis scaled to its data.
@@ -74,11 +89,12 @@ def _plot_bands(t_s: np.ndarray, series: dict[str, np.ndarray], width: int, heig
     import cv2
 
     n = max(len(series), 1)
-    band = max((height - 30) // n, 40)
+    band = max((height - 30 - (n - 1) * _TICK_ROWS) // n, 40)
     parts = []
     for name, v in series.items():
         part = _plot(t_s, {name: v}, width, band + 30, unit)
-        parts.append(part[:-30] if len(parts) < n - 1 else part)  # the time axis once, under the last band
+        # the time axis once, under the last band; the others keep the rows of their lowest tick label
+        parts.append(part[:-(30 - _TICK_ROWS)] if len(parts) < n - 1 else part)
     img = np.concatenate(parts, axis=0)
     return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA) if img.shape[0] > height else img
 
@@ -146,21 +162,44 @@ def _log_image(counts: np.ndarray, where: np.ndarray | None = None) -> np.ndarra
     return np.log1p(counts) / np.log1p(max(scale, 1e-9))
 
 
-def _sensor_panel(pos: np.ndarray, neg: np.ndarray, width: int) -> np.ndarray:
+def net_polarity_image(pos: np.ndarray, neg: np.ndarray) -> tuple[np.ndarray, int]:
+    """(BGR uint8 image of ``pos - neg`` on a diverging map, the count shown at full colour).
+
+    Blue (net negative) - white (zero: no events, or as many of each sign) - red (net positive), scaled to
+    the 99th percentile of ``|pos - neg|`` over the pixels with events. Net polarity says where brightness
+    rose and where it fell; the two counts overlaid instead (red + blue) give a near-uniform magenta on any
+    textured scene, where every pixel sees both signs.
+
+    Raises:
+        PanoScanError: ``pos`` and ``neg`` differ in shape or are not 2-D.
+    """
+    from panoscan.errors import PanoScanError
+
+    pos, neg = np.asarray(pos), np.asarray(neg)
+    if pos.shape != neg.shape or pos.ndim != 2:
+        raise PanoScanError(f"net polarity: pos and neg must be 2-D of one shape, got {pos.shape} and {neg.shape}")
+    net = pos.astype(np.int64) - neg.astype(np.int64)
+    seen = np.abs(net[(pos + neg) > 0])
+    scale = max(1, int(np.ceil(np.percentile(seen, 99)))) if seen.size else 1
+    n = np.clip(net / scale, -1.0, 1.0)
+    img = np.empty(net.shape + (3,), np.float64)
+    img[..., 0] = np.where(n > 0, 1.0 - n, 1.0)  # BGR: blue stays up unless net positive
+    img[..., 1] = 1.0 - np.abs(n)
+    img[..., 2] = np.where(n < 0, 1.0 + n, 1.0)  # red stays up unless net negative
+    return _to_u8(img), scale
+
+
+def _sensor_panel(pos: np.ndarray, neg: np.ndarray, width: int) -> tuple[np.ndarray, int]:
+    """(event count (log) | net polarity, side by side at ``width``; the polarity map's full-colour count)."""
     import cv2
 
     counts = pos + neg
     half = (width - 4) // 2
     cnt = cv2.applyColorMap(_to_u8(_log_image(counts)), cv2.COLORMAP_INFERNO)
-    both = np.concatenate([pos[counts > 0], neg[counts > 0]])
-    both = both[both > 0]
-    scale = max(float(np.percentile(both, 99)) if both.size else 1.0, 1e-9)
-    pol = np.zeros(pos.shape + (3,), np.uint8)
-    pol[..., 2] = _to_u8(pos / scale)  # BGR: positive red
-    pol[..., 0] = _to_u8(neg / scale)  # negative blue
+    pol, scale = net_polarity_image(pos, neg)
     a, b = _fit(cnt, half), _fit(pol, half)
     gap = np.full((a.shape[0], width - 2 * half, 3), 30, np.uint8)
-    return np.hstack([a, gap, b])
+    return np.hstack([a, gap, b]), scale
 
 
 def _crop_box(counts: np.ndarray, margin: int = 8) -> tuple[int, int, int, int] | None:
@@ -403,9 +442,10 @@ def scene_contact_sheet(path: str | os.PathLike[str], out: str | os.PathLike[str
     panels, sphere = _gt_panels(d, sid, width)
     panels += _sphere_panels(d, "" if panels else f"{title}  ", width)
     head = "" if panels else f"{title}  "
-    panels.append(("sensor_events", _label(_sensor_panel(d.pos, d.neg, width),
-                                           f"{head}sensor {d.sensor[0]}x{d.sensor[1]}: event count (log) | "
-                                           "positive red, negative blue")))
+    sensor, pol_scale = _sensor_panel(d.pos, d.neg, width)
+    panels.append(("sensor_events", _label(sensor, f"{head}sensor {d.sensor[0]}x{d.sensor[1]}: event count (log) "
+                                                   f"| net polarity: red +, blue -, white 0 (full at "
+                                                   f"{pol_scale} events)")))
     panels += _rate_panel(d, width) + _frames_panel(d.frames, width) + _trajectory_panel(d, width)
     sheet = np.vstack([_pad_to(p, width) for _, p in panels])
     out.parent.mkdir(parents=True, exist_ok=True)
