@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import inspect
 import json
 import os
 import time
@@ -37,6 +36,7 @@ from panoscan.pipeline.generate_config import (
 from renderers import create as create_renderer
 from renderers.base import Renderer
 from renderers.gt import gt_luma
+from renderers.panorama import takes_visible_band
 from renderers.sampling import plan_render_times
 from renderers.sources import open_source
 from simulator import EventSimulator, SimulatorConfig
@@ -130,14 +130,6 @@ def _renderer(cfg: GenerateConfig) -> Any:
                    lambda: create_renderer(cfg.renderer, **cfg.renderer_config))
 
 
-def _takes(fn: Any, name: str) -> bool:
-    """Whether ``fn`` has a parameter ``name`` (a scene source's optional ``visible``)."""
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-
-
 def _fills(renderer: Any) -> bool:
     """Whether ``renderer.render`` takes an ``out`` array to fill: every :class:`renderers.base.Renderer` does."""
     return isinstance(renderer, Renderer)
@@ -164,7 +156,7 @@ VISIBLE_MARGIN = 1.0 / 180.0
 
 def _visible_hint(source: Any, camera: Any, traj: Any) -> dict[str, Any]:
     """``{"visible": (v0, v1)}`` for a source whose ``panorama`` takes the band of heights the scan sees."""
-    if not _takes(source.panorama, "visible"):
+    if not takes_visible_band(source):
         return {}
     v0, v1 = view_extent(camera, traj.q)
     return {"visible": (max(0.0, v0 - VISIBLE_MARGIN), min(1.0, v1 + VISIBLE_MARGIN))}
