@@ -446,6 +446,317 @@ def _prune(ckpt_dir: Path, keep: int) -> None:
         p.with_suffix(".json").unlink(missing_ok=True)
 
 
+def _training_config(name: str, trainer: Any, config: str, opts: TrainOptions,
+                     overrides: Mapping[str, Any] | None) -> Any:
+    """The named training config with ``overrides`` and ``opts.epochs`` applied, checked before and after.
+
+    Kept apart so :func:`run_training` reads as setup, epochs, write-out.
+    """
+    from panoscan.config import apply_overrides
+
+    configs = dict(trainer.configs)
+    if config not in configs:
+        raise unknown_name(f"{name} training config", config, sorted(configs))
+    cfg = configs[config]
+    _check_cfg(name, config, cfg)
+    if overrides:
+        cfg = apply_overrides(cfg, dict(overrides))
+    if opts.epochs is not None:
+        cfg = dataclasses.replace(cfg, epochs=int(opts.epochs))
+    _check_cfg(name, config, cfg)
+    return cfg
+
+
+def _check_resume(run_dir: Path, state_path: Path, opts: TrainOptions, main: bool, ask: Mapping[str, Any],
+                  identity: Mapping[str, Any]) -> Any:
+    """Refuse a run folder that does not fit the call; return the saved training state when resuming.
+
+    Process 0 refuses an existing run without ``resume``; with ``resume`` the saved run must have the same
+    method, config (epochs aside), seed, world size and dataset, so a resumed run continues the same one.
+
+    Returns:
+        The loaded training state, or None when not resuming.
+    """
+    resumed = None
+    if main:
+        if state_path.exists() and not opts.resume:
+            raise PanoScanError(f"{run_dir} already holds a training run; continue it with --resume or "
+                                "choose another --out")
+    if opts.resume:
+        if not state_path.exists():
+            raise PanoScanError(f"--resume: {run_dir} holds no training state ({state_path} missing)")
+        resumed, side = load_training_state(state_path)
+        before = side.get("run", {})
+        for key in ("method", "config_name", "seed", "world_size"):
+            if before.get(key) != ask[key]:
+                raise PanoScanError(f"--resume: the run in {run_dir} has {key}={before.get(key)!r}, this "
+                                    f"call {ask[key]!r}")
+        if (before.get("dataset") or {}).get("manifest_sha256") != identity["manifest_sha256"]:
+            raise PanoScanError(f"--resume: the run in {run_dir} was trained on another dataset "
+                                f"({(before.get('dataset') or {}).get('data_dir')})")
+        prev_cfg = dict(before.get("config") or {})
+        now_cfg = dict(ask["config"])
+        prev_cfg.pop("epochs", None)
+        now_cfg.pop("epochs", None)
+        if prev_cfg != now_cfg:
+            raise PanoScanError(f"--resume: the training config differs from the run's in {run_dir} "
+                                "(only epochs may change)")
+    return resumed
+
+
+@dataclass
+class _Run:
+    """What the helpers of one :func:`run_training` call share: its fixed setup and its growing state.
+
+    One object instead of a dozen arguments per helper; ``history``, ``gstep``, ``last_ckpt``,
+    ``last_sha`` and ``epoch_times`` change as epochs finish.
+    """
+
+    name: str
+    trainer: Any
+    cfg: Any
+    opts: TrainOptions
+    dist_env: _Dist
+    device: Any
+    run_dir: Path
+    ckpt_dir: Path
+    state_path: Path
+    ask: dict[str, Any]
+    train_ds: Any
+    val_ds: Any
+    model: Any
+    net: Any
+    opt: Any
+    sched: Any
+    steps: int
+    sidecar_base: dict[str, Any]
+    history: list[dict[str, Any]]
+    epoch0: int = 0
+    gstep: int = 0
+    last_ckpt: Path | None = None
+    last_sha: str | None = None
+    epoch_times: list[float] = field(default_factory=list)
+
+    def amp(self) -> Any:
+        """The autocast context of a forward pass (bf16 when ``opts.bf16``, otherwise a no-op)."""
+        import torch
+
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.opts.bf16)
+
+
+def _setup_run(name: str, trainer: Any, config: str, cfg: Any, opts: TrainOptions,
+               dist_env: _Dist, device: Any, run_dir: Path, ask: dict[str, Any], identity: Mapping[str, Any],
+               data_root: Path, resumed: Any) -> _Run:
+    """Seed, build the datasets, model, optimizer and scheduler, restore a resumed state, wrap for DDP.
+
+    Process 0 builds the dataset caches first (the others wait at a barrier), so they are built once.
+    """
+    import torch
+
+    from panoscan.provenance import git_hash, versions
+
+    torch.manual_seed(opts.seed)
+    np.random.seed(opts.seed % 2**32)
+    random.seed(opts.seed)
+    cache_dir = run_dir / "cache"
+    if not dist_env.main:
+        dist_env.barrier()  # process 0 builds the caches first
+    train_ds, val_ds = trainer.datasets(data_root, cfg, cache_dir)
+    if dist_env.main:
+        dist_env.barrier()
+    model = trainer.build_model(cfg).to(device)
+    opt = trainer.optimizer(model, cfg)
+    steps = len(train_ds) // cfg.batch_size
+    if steps < 1:
+        raise PanoScanError(f"{name}: {len(train_ds)} training samples make no batch of {cfg.batch_size}")
+    sched = trainer.scheduler(opt, cfg, steps)
+    history: list[dict[str, Any]] = []
+    epoch0, gstep = 0, 0
+    if resumed is not None:
+        model.load_state_dict(resumed["model"])
+        opt.load_state_dict(resumed["optimizer"])
+        if sched is not None and resumed.get("scheduler") is not None:
+            sched.load_state_dict(resumed["scheduler"])
+        _set_rng_state(resumed["rng"])
+        epoch0, gstep = int(resumed["epoch"]), int(resumed["global_step"])
+        history = list(resumed["history"])
+    net = model
+    if dist_env.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    sidecar_base = {"method": name, "method_version": ask["method_version"], "config_name": config,
+                    "train_config": ask["config"], "checkpoint_config": trainer.checkpoint_config(cfg),
+                    "versions": versions(), "git": git_hash(), "dataset": identity,
+                    "seed": int(opts.seed), "world_size": dist_env.world, "bf16": bool(opts.bf16)}
+    ckpt_dir = run_dir / "checkpoints"
+    r = _Run(name=name, trainer=trainer, cfg=cfg, opts=opts, dist_env=dist_env, device=device, run_dir=run_dir,
+             ckpt_dir=ckpt_dir, state_path=ckpt_dir / "train_state.safetensors", ask=ask, train_ds=train_ds,
+             val_ds=val_ds, model=model, net=net, opt=opt, sched=sched, steps=steps, sidecar_base=sidecar_base,
+             history=history, epoch0=epoch0, gstep=gstep)
+    if epoch0:
+        cand = ckpt_dir / f"epoch_{epoch0:04d}.safetensors"
+        r.last_ckpt = cand if cand.exists() else None
+    return r
+
+
+def _train_steps(r: _Run, epoch: int, t0: float, tqdm: Any) -> tuple[float, dict[str, float], int]:
+    """One epoch's optimizer steps over its shuffled batches, with the progress bar on process 0.
+
+    Returns:
+        The summed loss, the summed loss parts by name, and the number of steps, for the epoch's means.
+
+    Raises:
+        PanoScanError: a non-finite loss (naming the last complete checkpoint).
+    """
+    import torch
+
+    cfg, opts, dist_env = r.cfg, r.opts, r.dist_env
+    grad_clip = getattr(cfg, "grad_clip", None)
+    show = opts.progress and dist_env.main
+    batches = epoch_batches(len(r.train_ds), cfg.batch_size, opts.seed, epoch, dist_env.rank, dist_env.world)
+    loader = torch.utils.data.DataLoader(r.train_ds, batch_sampler=batches, num_workers=opts.num_workers)
+    r.net.train()
+    tot, parts_sum, n = 0.0, {}, 0
+    remaining = cfg.epochs - epoch
+    bar = tqdm(loader, total=r.steps, desc=f"epoch {epoch}/{cfg.epochs}", disable=not show,
+               unit="step", leave=False, file=sys.stderr, dynamic_ncols=True)
+    for batch in bar:
+        batch = _to_device(batch, r.device)
+        with r.amp():
+            loss, parts = r.trainer.loss(r.net, batch, cfg)
+        if not torch.isfinite(loss.detach()):
+            raise PanoScanError(f"{r.name}: the loss is {float(loss)} at epoch {epoch}, step {n + 1}; "
+                                f"stopped (the last complete checkpoint is {r.last_ckpt})")
+        r.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if grad_clip:
+            torch.nn.utils.clip_grad_norm_(r.model.parameters(), float(grad_clip))
+        r.opt.step()
+        if r.sched is not None:
+            r.sched.step()
+        r.gstep += 1
+        n += 1
+        tot += float(loss.detach())
+        for k, v in (parts or {}).items():
+            parts_sum[k] = parts_sum.get(k, 0.0) + float(v)
+        if show:
+            el = time.perf_counter() - t0
+            per_step = el / n
+            eta = per_step * (r.steps - n) + per_step * r.steps * remaining
+            bar.set_postfix_str(f"loss {tot / n:.4g} ETA {_fmt_s(eta)}")
+    bar.close()
+    return tot, parts_sum, n
+
+
+def _epoch_row(r: _Run, epoch: int, t0: float, tot: float, parts_sum: Mapping[str, float], n: int
+               ) -> dict[str, Any]:
+    """The epoch's ``log.csv`` row: loss means over processes, validation (process 0), lr and speed."""
+    means = r.dist_env.mean([tot / n] + [parts_sum[k] / n for k in sorted(parts_sum)])
+    row: dict[str, Any] = {"epoch": epoch, "step": r.gstep, "loss": means[0]}
+    row.update({k: v for k, v in zip(sorted(parts_sum), means[1:])})
+    train_s = time.perf_counter() - t0
+    if r.dist_env.main:
+        row.update(_validate(r.trainer, r.model, r.val_ds, r.cfg, r.device, r.amp))
+    row.update({"lr": float(r.opt.param_groups[0]["lr"]), "epoch_s": time.perf_counter() - t0,
+                "steps_per_s": n / train_s if train_s > 0 else float("nan")})
+    return row
+
+
+def _save_epoch(r: _Run, epoch: int, row: Mapping[str, Any], t0: float, t_start: float) -> None:
+    """On process 0: the epoch's checkpoint, the resumable training state, the log and a summary line.
+
+    Every process records the epoch's duration (the ``max_hours`` check needs it).
+    """
+    from panoscan.provenance import utc_now
+
+    if not r.dist_env.main:
+        r.epoch_times.append(time.perf_counter() - t0)
+        return
+    cfg = r.cfg
+    side = {**r.sidecar_base, "epoch": epoch, "epochs": cfg.epochs,
+            "val": {"psnr": row.get("val_psnr"), "ssim": row.get("val_ssim")}, "created": utc_now()}
+    path = r.ckpt_dir / f"epoch_{epoch:04d}.safetensors"
+    sha = save_checkpoint(path, r.model.state_dict(), side)
+    state = {"model": r.model.state_dict(), "optimizer": r.opt.state_dict(),
+             "scheduler": None if r.sched is None else r.sched.state_dict(), "rng": _rng_state(),
+             "epoch": epoch, "global_step": r.gstep, "history": r.history}
+    save_training_state(r.state_path, state, {"run": r.ask, "checkpoint": path.name, "checkpoint_sha256": sha})
+    r.last_ckpt, r.last_sha = path, sha
+    _prune(r.ckpt_dir, r.opts.keep)
+    _write_log(r.history, r.run_dir)
+    r.epoch_times.append(time.perf_counter() - t0)
+    el = time.perf_counter() - t_start
+    eta = float(np.mean(r.epoch_times)) * (cfg.epochs - epoch)
+    print(f"epoch {epoch}/{cfg.epochs}  loss {row['loss']:.5g}  val PSNR {row['val_psnr']:.2f} dB"
+          f"  SSIM {row['val_ssim']:.4f}  ({row['epoch_s']:.1f} s, {row['steps_per_s']:.2f} "
+          f"steps/s, elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)})", file=sys.stderr, flush=True)
+
+
+def _run_epochs(r: _Run) -> str:
+    """The epochs from the one after ``r.epoch0``; stops at the end, after ``max_hours`` or on Ctrl-C.
+
+    Returns:
+        How it stopped: ``done``, ``max_hours`` or ``interrupted``.
+    """
+    cfg, opts, dist_env = r.cfg, r.opts, r.dist_env
+    t_start = time.perf_counter()
+    stopped = "done"
+    try:
+        from tqdm import tqdm
+
+        for epoch in range(r.epoch0 + 1, cfg.epochs + 1):
+            t0 = time.perf_counter()
+            tot, parts_sum, n = _train_steps(r, epoch, t0, tqdm)
+            row = _epoch_row(r, epoch, t0, tot, parts_sum, n)
+            r.history.append(row)
+            _save_epoch(r, epoch, row, t0, t_start)
+            dist_env.barrier()
+            if opts.max_hours is not None and epoch < cfg.epochs:
+                el = time.perf_counter() - t_start
+                if dist_env.any(el + r.epoch_times[-1] > opts.max_hours * 3600):
+                    stopped = "max_hours"
+                    break
+    except KeyboardInterrupt:
+        stopped = "interrupted"
+        if dist_env.main:
+            print(f"interrupted: the last complete checkpoint is {r.last_ckpt or 'none (no epoch finished)'}",
+                  file=sys.stderr, flush=True)
+    return stopped
+
+
+def _early_result(r: _Run, stopped: str) -> TrainResult:
+    """The result of a run with no final write-out (interrupted, or no epoch run): the last epoch's checkpoint."""
+    sha = None
+    if r.last_ckpt is not None and r.last_ckpt.exists():
+        from benchmark.training.checkpoints import file_sha256
+
+        sha = r.last_sha or file_sha256(r.last_ckpt)
+    return TrainResult(r.run_dir, r.last_ckpt, sha, int(r.history[-1]["epoch"]) if r.history else 0, stopped,
+                       r.history)
+
+
+def _write_final(r: _Run, stopped: str) -> TrainResult:
+    """Process 0 writes ``final.safetensors`` (with the history in its sidecar); every process returns it."""
+    from panoscan.provenance import utc_now
+
+    final = r.run_dir / "final.safetensors"
+    fsha = None
+    if r.dist_env.main:
+        last = r.history[-1]
+        side = {**r.sidecar_base, "epoch": int(last["epoch"]), "epochs": r.cfg.epochs, "stopped": stopped,
+                "val": {"psnr": last.get("val_psnr"), "ssim": last.get("val_ssim")},
+                "history": [{k: h.get(k) for k in ("epoch", "loss", "val_psnr", "val_ssim")} for h in r.history],
+                "created": utc_now()}
+        fsha = save_checkpoint(final, r.model.state_dict(), side)
+    r.dist_env.barrier()
+    if fsha is None:
+        from benchmark.training.checkpoints import file_sha256
+
+        fsha = file_sha256(final)
+    return TrainResult(r.run_dir, final, fsha, int(r.history[-1]["epoch"]), stopped, r.history)
+
+
 # ----------------------------------------------------------------------------------------------------------
 def run_training(method: str | type, data_dir: str | os.PathLike[str], out: str | os.PathLike[str], *,
                  config: str = "cpu", options: TrainOptions | None = None,
@@ -471,21 +782,12 @@ def run_training(method: str | type, data_dir: str | os.PathLike[str], out: str 
     """
     import torch
 
-    from panoscan.config import apply_overrides, to_dict
-    from panoscan.provenance import git_hash, utc_now, versions
+    from panoscan.config import to_dict
+    from panoscan.provenance import utc_now
 
     opts = options or TrainOptions()
     name, cls, trainer = get_trainer(method)
-    configs = dict(trainer.configs)
-    if config not in configs:
-        raise unknown_name(f"{name} training config", config, sorted(configs))
-    cfg = configs[config]
-    _check_cfg(name, config, cfg)
-    if overrides:
-        cfg = apply_overrides(cfg, dict(overrides))
-    if opts.epochs is not None:
-        cfg = dataclasses.replace(cfg, epochs=int(opts.epochs))
-    _check_cfg(name, config, cfg)
+    cfg = _training_config(name, trainer, config, opts, overrides)
 
     dist_env = _Dist(opts.device)
     try:
@@ -493,194 +795,23 @@ def run_training(method: str | type, data_dir: str | os.PathLike[str], out: str 
             torch.set_num_threads(int(opts.threads))
         device = torch.device(dist_env.device)
         run_dir = Path(out)
-        ckpt_dir = run_dir / "checkpoints"
-        state_path = ckpt_dir / "train_state.safetensors"
+        state_path = run_dir / "checkpoints" / "train_state.safetensors"
         from benchmark.training.data import training_data
 
         data = training_data(data_dir)
         ask = {"method": name, "method_version": str(getattr(cls, "version", "1")), "config_name": config,
                "config": to_dict(cfg), "dataset": data.identity, "seed": int(opts.seed),
                "world_size": dist_env.world}
-        resumed = None
-        if dist_env.main:
-            if state_path.exists() and not opts.resume:
-                raise PanoScanError(f"{run_dir} already holds a training run; continue it with --resume or "
-                                    "choose another --out")
-        if opts.resume:
-            if not state_path.exists():
-                raise PanoScanError(f"--resume: {run_dir} holds no training state ({state_path} missing)")
-            resumed, side = load_training_state(state_path)
-            before = side.get("run", {})
-            for key in ("method", "config_name", "seed", "world_size"):
-                if before.get(key) != ask[key]:
-                    raise PanoScanError(f"--resume: the run in {run_dir} has {key}={before.get(key)!r}, this "
-                                        f"call {ask[key]!r}")
-            if (before.get("dataset") or {}).get("manifest_sha256") != data.identity["manifest_sha256"]:
-                raise PanoScanError(f"--resume: the run in {run_dir} was trained on another dataset "
-                                    f"({(before.get('dataset') or {}).get('data_dir')})")
-            prev_cfg = dict(before.get("config") or {})
-            now_cfg = dict(ask["config"])
-            prev_cfg.pop("epochs", None)
-            now_cfg.pop("epochs", None)
-            if prev_cfg != now_cfg:
-                raise PanoScanError(f"--resume: the training config differs from the run's in {run_dir} "
-                                    "(only epochs may change)")
+        resumed = _check_resume(run_dir, state_path, opts, dist_env.main, ask, data.identity)
         if dist_env.main:
             run_dir.mkdir(parents=True, exist_ok=True)
             (run_dir / "run.json").write_text(json.dumps({**ask, "options": dataclasses.asdict(opts),
                                                           "started": utc_now()}, indent=1, default=str))
-
-        torch.manual_seed(opts.seed)
-        np.random.seed(opts.seed % 2**32)
-        random.seed(opts.seed)
-        cache_dir = run_dir / "cache"
-        if not dist_env.main:
-            dist_env.barrier()  # process 0 builds the caches first
-        train_ds, val_ds = trainer.datasets(data.root, cfg, cache_dir)
-        if dist_env.main:
-            dist_env.barrier()
-        model = trainer.build_model(cfg).to(device)
-        opt = trainer.optimizer(model, cfg)
-        steps = len(train_ds) // cfg.batch_size
-        if steps < 1:
-            raise PanoScanError(f"{name}: {len(train_ds)} training samples make no batch of {cfg.batch_size}")
-        sched = trainer.scheduler(opt, cfg, steps)
-        history: list[dict[str, Any]] = []
-        epoch0, gstep = 0, 0
-        if resumed is not None:
-            model.load_state_dict(resumed["model"])
-            opt.load_state_dict(resumed["optimizer"])
-            if sched is not None and resumed.get("scheduler") is not None:
-                sched.load_state_dict(resumed["scheduler"])
-            _set_rng_state(resumed["rng"])
-            epoch0, gstep = int(resumed["epoch"]), int(resumed["global_step"])
-            history = list(resumed["history"])
-        net = model
-        if dist_env.world > 1:
-            from torch.nn.parallel import DistributedDataParallel
-
-            net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-
-        def amp() -> Any:
-            return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=opts.bf16)
-
-        sidecar_base = {"method": name, "method_version": ask["method_version"], "config_name": config,
-                        "train_config": ask["config"], "checkpoint_config": trainer.checkpoint_config(cfg),
-                        "versions": versions(), "git": git_hash(), "dataset": data.identity,
-                        "seed": int(opts.seed), "world_size": dist_env.world, "bf16": bool(opts.bf16)}
-        last_ckpt: Path | None = None
-        last_sha: str | None = None
-        if epoch0:
-            cand = ckpt_dir / f"epoch_{epoch0:04d}.safetensors"
-            last_ckpt = cand if cand.exists() else None
-        t_start = time.perf_counter()
-        epoch_times: list[float] = []
-        stopped = "done"
-        grad_clip = getattr(cfg, "grad_clip", None)
-        show = opts.progress and dist_env.main
-        try:
-            from tqdm import tqdm
-
-            for epoch in range(epoch0 + 1, cfg.epochs + 1):
-                t0 = time.perf_counter()
-                batches = epoch_batches(len(train_ds), cfg.batch_size, opts.seed, epoch, dist_env.rank,
-                                        dist_env.world)
-                loader = torch.utils.data.DataLoader(train_ds, batch_sampler=batches,
-                                                     num_workers=opts.num_workers)
-                net.train()
-                tot, parts_sum, n = 0.0, {}, 0
-                remaining = cfg.epochs - epoch
-                bar = tqdm(loader, total=steps, desc=f"epoch {epoch}/{cfg.epochs}", disable=not show,
-                           unit="step", leave=False, file=sys.stderr, dynamic_ncols=True)
-                for batch in bar:
-                    batch = _to_device(batch, device)
-                    with amp():
-                        loss, parts = trainer.loss(net, batch, cfg)
-                    if not torch.isfinite(loss.detach()):
-                        raise PanoScanError(f"{name}: the loss is {float(loss)} at epoch {epoch}, step {n + 1}; "
-                                            f"stopped (the last complete checkpoint is {last_ckpt})")
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    if grad_clip:
-                        torch.nn.utils.clip_grad_norm_(model.parameters(), float(grad_clip))
-                    opt.step()
-                    if sched is not None:
-                        sched.step()
-                    gstep += 1
-                    n += 1
-                    tot += float(loss.detach())
-                    for k, v in (parts or {}).items():
-                        parts_sum[k] = parts_sum.get(k, 0.0) + float(v)
-                    if show:
-                        el = time.perf_counter() - t0
-                        per_step = el / n
-                        eta = per_step * (steps - n) + per_step * steps * remaining
-                        bar.set_postfix_str(f"loss {tot / n:.4g} ETA {_fmt_s(eta)}")
-                bar.close()
-                means = dist_env.mean([tot / n] + [parts_sum[k] / n for k in sorted(parts_sum)])
-                row: dict[str, Any] = {"epoch": epoch, "step": gstep, "loss": means[0]}
-                row.update({k: v for k, v in zip(sorted(parts_sum), means[1:])})
-                train_s = time.perf_counter() - t0
-                if dist_env.main:
-                    row.update(_validate(trainer, model, val_ds, cfg, device, amp))
-                row.update({"lr": float(opt.param_groups[0]["lr"]), "epoch_s": time.perf_counter() - t0,
-                            "steps_per_s": n / train_s if train_s > 0 else float("nan")})
-                history.append(row)
-                if dist_env.main:
-                    side = {**sidecar_base, "epoch": epoch, "epochs": cfg.epochs,
-                            "val": {"psnr": row.get("val_psnr"), "ssim": row.get("val_ssim")},
-                            "created": utc_now()}
-                    path = ckpt_dir / f"epoch_{epoch:04d}.safetensors"
-                    sha = save_checkpoint(path, model.state_dict(), side)
-                    state = {"model": model.state_dict(), "optimizer": opt.state_dict(),
-                             "scheduler": None if sched is None else sched.state_dict(), "rng": _rng_state(),
-                             "epoch": epoch, "global_step": gstep, "history": history}
-                    save_training_state(state_path, state, {"run": ask, "checkpoint": path.name,
-                                                            "checkpoint_sha256": sha})
-                    last_ckpt, last_sha = path, sha
-                    _prune(ckpt_dir, opts.keep)
-                    _write_log(history, run_dir)
-                    epoch_times.append(time.perf_counter() - t0)
-                    el = time.perf_counter() - t_start
-                    eta = float(np.mean(epoch_times)) * (cfg.epochs - epoch)
-                    print(f"epoch {epoch}/{cfg.epochs}  loss {row['loss']:.5g}  val PSNR {row['val_psnr']:.2f} dB"
-                          f"  SSIM {row['val_ssim']:.4f}  ({row['epoch_s']:.1f} s, {row['steps_per_s']:.2f} "
-                          f"steps/s, elapsed {_fmt_s(el)}, ETA {_fmt_s(eta)})", file=sys.stderr, flush=True)
-                else:
-                    epoch_times.append(time.perf_counter() - t0)
-                dist_env.barrier()
-                if opts.max_hours is not None and epoch < cfg.epochs:
-                    el = time.perf_counter() - t_start
-                    if dist_env.any(el + epoch_times[-1] > opts.max_hours * 3600):
-                        stopped = "max_hours"
-                        break
-        except KeyboardInterrupt:
-            stopped = "interrupted"
-            if dist_env.main:
-                print(f"interrupted: the last complete checkpoint is {last_ckpt or 'none (no epoch finished)'}",
-                      file=sys.stderr, flush=True)
-        if stopped == "interrupted" or not history:
-            sha = None
-            if last_ckpt is not None and last_ckpt.exists():
-                from benchmark.training.checkpoints import file_sha256
-
-                sha = last_sha or file_sha256(last_ckpt)
-            return TrainResult(run_dir, last_ckpt, sha, int(history[-1]["epoch"]) if history else 0, stopped,
-                               history)
-        final = run_dir / "final.safetensors"
-        fsha = None
-        if dist_env.main:
-            last = history[-1]
-            side = {**sidecar_base, "epoch": int(last["epoch"]), "epochs": cfg.epochs, "stopped": stopped,
-                    "val": {"psnr": last.get("val_psnr"), "ssim": last.get("val_ssim")},
-                    "history": [{k: r.get(k) for k in ("epoch", "loss", "val_psnr", "val_ssim")} for r in history],
-                    "created": utc_now()}
-            fsha = save_checkpoint(final, model.state_dict(), side)
-        dist_env.barrier()
-        if fsha is None:
-            from benchmark.training.checkpoints import file_sha256
-
-            fsha = file_sha256(final)
-        return TrainResult(run_dir, final, fsha, int(history[-1]["epoch"]), stopped, history)
+        r = _setup_run(name, trainer, config, cfg, opts, dist_env, device, run_dir, ask, data.identity,
+                       data.root, resumed)
+        stopped = _run_epochs(r)
+        if stopped == "interrupted" or not r.history:
+            return _early_result(r, stopped)
+        return _write_final(r, stopped)
     finally:
         dist_env.close()
