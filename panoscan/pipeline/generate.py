@@ -13,6 +13,7 @@ use are re-exported here.
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -202,6 +203,139 @@ class GenerateReport:
         return not self.failed
 
 
+def _splits_after(splits: Sequence[str] | None, manifest: dict[str, Any] | None
+                  ) -> tuple[list[str] | None, list[str] | None]:
+    """The splits this run makes and those the folder holds after it (None: all), checking the names.
+
+    A full run now or before (which records no ``splits_generated``) leaves all splits.
+    """
+    chosen = None if splits is None else sorted(set(splits))
+    for sp in chosen or ():
+        if sp not in SPLITS:
+            raise unknown_name("split", sp, SPLITS)
+    if chosen is None or (manifest is not None and "splits_generated" not in manifest):
+        generated = None
+    else:
+        generated = sorted(set((manifest or {}).get("splits_generated") or []) | set(chosen))
+    return chosen, generated
+
+
+def _plan_scenes(cfg: GenerateConfig, out: Path, records: dict[str, Any], chosen: list[str] | None
+                 ) -> tuple[list[int], list[str], dict[str, str]]:
+    """Sort the chosen splits' scenes into kept (valid files, adopted into ``records``) and to make.
+
+    A file that fails its checks, or a record listed complete without its file, is dropped (and the file
+    removed) and its reason kept; records beyond a smaller ``cfg.n`` are dropped from ``records``.
+
+    Returns:
+        The indices to make, the ids kept, and id -> why it is redone.
+    """
+    todo, skipped, redone = [], [], {}
+    for index in range(int(cfg.n)):
+        if chosen is not None and scene_split(cfg, index) not in chosen:
+            continue  # another split's scene: neither made nor touched
+        sid = scene_id(index)
+        path = out / "scenes" / f"{sid}.h5"
+        if path.exists():
+            rec, why = _adopt(path, cfg, index, records.get(sid))
+            if rec is not None:
+                records[sid] = rec
+                skipped.append(sid)
+                continue
+            redone[sid] = why
+            records.pop(sid, None)  # its old record certified a file that is gone now
+            path.unlink()
+        elif records.get(sid, {}).get("status") == "complete":
+            redone[sid] = "listed complete in manifest.json, but its file is missing"
+            records.pop(sid)
+        todo.append(index)
+    for sid in [s for s in records if int(records[s].get("index", 0)) >= cfg.n]:
+        records.pop(sid)  # failed records beyond a smaller --n: not part of this dataset
+    return todo, skipped, redone
+
+
+def _manifest_of(cfg: GenerateConfig, chash: str, records: dict[str, Any], created: Any,
+                 history: list[dict[str, Any]], generated: list[str] | None, preset: str | None
+                 ) -> dict[str, Any]:
+    """The manifest as the run stands now (written at the start, every few seconds and at the end)."""
+    counts = {s: 0 for s in SPLITS}
+    for rec in records.values():
+        if rec.get("status") == "complete":
+            counts[rec["split"]] += 1
+    return {
+        "schema_version": MANIFEST_SCHEMA_VERSION, "kind": "panoscan-dataset", "config": to_dict(cfg),
+        "config_hash": chash, "seed": int(cfg.seed), "n": int(cfg.n), "counts": counts,
+        "failed": sorted(s for s, r in records.items() if r.get("status") != "complete"),
+        "created": created, "provenance": provenance(), "runs": history,
+        **({} if generated is None else {"splits_generated": generated}),
+        **({"preset": preset} if preset else {}),
+        "scenes": dict(sorted(records.items())),
+    }
+
+
+def _adopt_orphans(cfg: GenerateConfig, out: Path, todo: Sequence[int], records: dict[str, Any],
+                   failed: dict[str, str], done: list[str]) -> None:
+    """Adopt the scenes renamed into place whose record never came back, so the manifest lists every file.
+
+    That happens on Ctrl-C or a dying worker between the rename and the end of its task.
+    """
+    for index in todo:
+        sid = scene_id(index)
+        path = out / "scenes" / f"{sid}.h5"
+        if records.get(sid, {}).get("status") != "complete" and path.exists():
+            rec, _ = _adopt(path, cfg, index, None)
+            if rec is not None:
+                records[sid] = rec
+                failed.pop(sid, None)
+                done.append(sid)
+
+
+def _remove_partials(out: Path) -> None:
+    """Remove the partial scene files a stopped run left (best effort: one that will not go is left)."""
+    for partial in (out / "scenes").glob("*.partial*"):
+        try:
+            partial.unlink()
+        except OSError:
+            pass
+
+
+def _prepare_folder(cfg: GenerateConfig, out: Path, manifest: dict[str, Any] | None,
+                    chosen: list[str] | None, force: bool,
+                    on_start: Callable[[DiskEstimate], None] | None) -> DiskEstimate:
+    """Check the config and the free disk, then make the folder's subfolders and clear stale partials.
+
+    Every check comes before anything is written; ``on_start`` hears the estimate between the two.
+
+    Returns:
+        The run's disk estimate (for the progress bar's projection).
+    """
+    preflight(cfg)
+    disk = disk_estimate(cfg, _pending(cfg, out, manifest, chosen), (manifest or {}).get("scenes"))
+    check_disk(disk, out, force=force)
+    if on_start is not None:
+        on_start(disk)
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    (out / "splits").mkdir(exist_ok=True)
+    for partial in (out / "scenes").glob("*.partial*"):
+        partial.unlink()
+    return disk
+
+
+def _task_record(cfg: GenerateConfig, index: int, rec: Any) -> dict[str, Any]:
+    """A task's record; a :class:`WorkerDied` becomes the scene's failed record, so it is listed."""
+    if isinstance(rec, WorkerDied):
+        rec = {"scene_id": scene_id(index), "index": index, "split": scene_split(cfg, index),
+               "status": "failed", "error": str(rec)}
+    return rec
+
+
+def _advance(bar: Any, started: float, n_events: int, disk_bar: _DiskProgress, n_failed: int) -> None:
+    """Step the progress bar by one scene, showing the event rate, the bytes and the failures so far."""
+    el = max(time.perf_counter() - started, 1e-9)
+    bar.set_postfix_str(f"{n_events / el / 1e6:.2f} Mev/s, {disk_bar.text()}, {n_failed} failed", refresh=False)
+    bar.update(1)
+
+
 def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: Any = None,
              progress: bool = True, command: str | None = None,
              on_record: Callable[[dict[str, Any]], None] | None = None, splits: Sequence[str] | None = None,
@@ -232,71 +366,18 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
     executor = executor or Executor()
     out = Path(out_dir)
     manifest = _resumable_manifest(cfg, out)
-    chosen = None if splits is None else sorted(set(splits))
-    for sp in chosen or ():
-        if sp not in SPLITS:
-            raise unknown_name("split", sp, SPLITS)
-    # the splits this folder holds after the run: None = all (a full run now or before, which records none)
-    if chosen is None or (manifest is not None and "splits_generated" not in manifest):
-        generated = None
-    else:
-        generated = sorted(set((manifest or {}).get("splits_generated") or []) | set(chosen))
+    chosen, generated = _splits_after(splits, manifest)
     preset = preset or (manifest or {}).get("preset")
     chash = config_hash(cfg)
-    preflight(cfg)
-    disk = disk_estimate(cfg, _pending(cfg, out, manifest, chosen), (manifest or {}).get("scenes"))
-    check_disk(disk, out, force=force)
-    if on_start is not None:
-        on_start(disk)
-    (out / "scenes").mkdir(parents=True, exist_ok=True)
-    (out / "splits").mkdir(exist_ok=True)
+    disk = _prepare_folder(cfg, out, manifest, chosen, force, on_start)
     records: dict[str, Any] = dict((manifest or {}).get("scenes", {}))
-    for partial in (out / "scenes").glob("*.partial*"):
-        partial.unlink()
-
-    todo, skipped, redone = [], [], {}
-    for index in range(int(cfg.n)):
-        if chosen is not None and scene_split(cfg, index) not in chosen:
-            continue  # another split's scene: neither made nor touched
-        sid = scene_id(index)
-        path = out / "scenes" / f"{sid}.h5"
-        if path.exists():
-            rec, why = _adopt(path, cfg, index, records.get(sid))
-            if rec is not None:
-                records[sid] = rec
-                skipped.append(sid)
-                continue
-            redone[sid] = why
-            records.pop(sid, None)  # its old record certified a file that is gone now
-            path.unlink()
-        elif records.get(sid, {}).get("status") == "complete":
-            redone[sid] = "listed complete in manifest.json, but its file is missing"
-            records.pop(sid)
-        todo.append(index)
-    for sid in [s for s in records if int(records[s].get("index", 0)) >= cfg.n]:
-        records.pop(sid)  # failed records beyond a smaller --n: not part of this dataset
-
+    todo, skipped, redone = _plan_scenes(cfg, out, records, chosen)
     started = time.perf_counter()
     created = (manifest or {}).get("created") or provenance()["created"]
     history = list((manifest or {}).get("runs", []))
     history.append({"command": command, "started": provenance()["created"], "todo": len(todo),
                     "executor": {"workers": executor.workers, "scheduler": executor.scheduler}})
-
-    def snapshot() -> dict[str, Any]:
-        counts = {s: 0 for s in SPLITS}
-        for rec in records.values():
-            if rec.get("status") == "complete":
-                counts[rec["split"]] += 1
-        return {
-            "schema_version": MANIFEST_SCHEMA_VERSION, "kind": "panoscan-dataset", "config": to_dict(cfg),
-            "config_hash": chash, "seed": int(cfg.seed), "n": int(cfg.n), "counts": counts,
-            "failed": sorted(s for s, r in records.items() if r.get("status") != "complete"),
-            "created": created, "provenance": provenance(), "runs": history,
-            **({} if generated is None else {"splits_generated": generated}),
-            **({"preset": preset} if preset else {}),
-            "scenes": dict(sorted(records.items())),
-        }
-
+    snapshot = functools.partial(_manifest_of, cfg, chash, records, created, history, generated, preset)
     _write_splits(cfg, out, generated)
     write_json_atomic(out / "manifest.json", snapshot())
     done: list[str] = []
@@ -311,10 +392,7 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
     try:
         with interruptible():  # Ctrl-C stops at the next chunk even if its first raise is lost
             for payload, rec in run_tasks(_task, payloads, executor):
-                index = payload[1]
-                if isinstance(rec, WorkerDied):
-                    rec = {"scene_id": scene_id(index), "index": index, "split": scene_split(cfg, index),
-                           "status": "failed", "error": str(rec)}
+                rec = _task_record(cfg, payload[1], rec)
                 records[rec["scene_id"]] = rec
                 disk_bar.add(rec)
                 if rec["status"] == "complete":
@@ -325,36 +403,19 @@ def generate(cfg: GenerateConfig, out_dir: str | os.PathLike[str], *, executor: 
                 if on_record is not None:
                     on_record(rec)
                 if bar is not None:
-                    el = max(time.perf_counter() - started, 1e-9)
-                    bar.set_postfix_str(f"{n_events / el / 1e6:.2f} Mev/s, {disk_bar.text()}, {len(failed)} failed",
-                                        refresh=False)
-                    bar.update(1)
+                    _advance(bar, started, n_events, disk_bar, len(failed))
                 if time.monotonic() - last_write > 2.0:
                     write_json_atomic(out / "manifest.json", snapshot())
                     last_write = time.monotonic()
     finally:
         if bar is not None:
             bar.close()
-        # a scene renamed into place whose record never came back (Ctrl-C or a dying worker between the
-        # rename and the end of its task): adopt it now, so that the manifest lists every complete file
-        for index in todo:
-            sid = scene_id(index)
-            path = out / "scenes" / f"{sid}.h5"
-            if records.get(sid, {}).get("status") != "complete" and path.exists():
-                rec, _ = _adopt(path, cfg, index, None)
-                if rec is not None:
-                    records[sid] = rec
-                    failed.pop(sid, None)
-                    done.append(sid)
+        _adopt_orphans(cfg, out, todo, records, failed, done)
         history[-1]["finished"] = provenance()["created"]
         history[-1]["seconds"] = time.perf_counter() - started
         final = snapshot()
         write_json_atomic(out / "manifest.json", final)
-        for partial in (out / "scenes").glob("*.partial*"):
-            try:
-                partial.unlink()
-            except OSError:
-                pass
+        _remove_partials(out)
 
     write_card(out, final, command=command)
     return GenerateReport(out, done, skipped, failed, time.perf_counter() - started, final, redone)
