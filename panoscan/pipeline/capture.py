@@ -336,6 +336,106 @@ def capture_attrs(*, scene_id: str, split: str, sensor: str, calibration_source:
     return attrs
 
 
+def _one_trajectory_source(inputs: Any, trajectory: str | os.PathLike[str] | None, config: CaptureConfig
+                           ) -> tuple[Any, Any]:
+    """Drop a folder's motion.txt when another trajectory source is asked for; refuse two sources given.
+
+    Returns:
+        The inputs (without the dropped angular velocity) and the dropped file (None when none was).
+    """
+    dropped_av = None
+    if (trajectory is not None or config.poses is not None) and "angular_velocity" in inputs.found:
+        dropped_av = inputs.found["angular_velocity"]  # the folder's motion.txt yields to the source asked for
+        inputs = dataclasses.replace(inputs, angular_velocity=None,
+                                     found={k: v for k, v in inputs.found.items() if k != "angular_velocity"})
+    given = [k for k, v in (("--angular-velocity", inputs.angular_velocity), ("--trajectory", trajectory),
+                            ("--poses", config.poses)) if v is not None]
+    if len(given) > 1:
+        raise PanoScanError(f"give one trajectory source, got {' and '.join(given)}")
+    if trajectory is not None and not Path(trajectory).is_file():
+        raise PanoScanError(f"{trajectory}: no such trajectory file")
+    return inputs, dropped_av
+
+
+def _source_attrs(inputs: Any, src: Any, calib_sha: str | None) -> dict[str, Any]:
+    """The scene's ``source`` attribute: the recording's identity, format and decoding (and calibration)."""
+    from panoscan.format import file_sha256
+
+    source = {"kind": "real", "id": inputs.events.resolve().parent.name if inputs.events.stem == "events"
+              else inputs.events.name, "path": str(inputs.events.resolve()), "sha256": file_sha256(inputs.events),
+              "format": src.format, "layout": src.layout, "t_unit": src.t_unit,
+              "polarity_encoding": src.polarity_encoding, "decoder": src.decoder}
+    if inputs.calib is not None:
+        source["calibration"] = {"path": str(inputs.calib.resolve()), "sha256": calib_sha}
+    return source
+
+
+def _stream_notes(st: Any, src: Any, notes: list[str]) -> None:
+    """Append to ``notes`` what reading the stream fixed: re-sorted events and events before a time base."""
+    if st.resorted:
+        notes.append(f"{st.resorted} event(s) were out of time order in the file (stable-sorted; the "
+                     f"latest arrived {st.max_lateness_us} us late)")
+    skipped = src.header.get("skipped_before_time_base")
+    if skipped:
+        notes.append(f"{skipped} event(s) before the file's first time word were skipped (no time base)")
+
+
+def _scene_record(sid: str, config: CaptureConfig, path: Path, st: Any, sensor_name: Any, camera: Any,
+                  cal_source: Any, pano: Any, traj_source: Any, source: dict[str, Any], src: Any,
+                  added: Any) -> dict[str, Any]:
+    """The manifest's record of the written scene: its file, checksum, event statistics and sources."""
+    from panoscan.format import file_sha256
+
+    n = st.events
+    dur = st.t_last_us
+    return {
+        "scene_id": sid, "split": config.split, "status": "complete", "file": f"scenes/{path.name}",
+        "sha256": file_sha256(path), "bytes": path.stat().st_size, "events": n,
+        "positive_fraction": st.positive / n if n else 0.0, "duration_us": dur,
+        "event_rate_hz": n / (dur * 1e-6) if dur else 0.0, "sensor": sensor_name,
+        "size": [camera.width, camera.height], "calibration": cal_source, "pano_shape": list(pano),
+        "trajectory": traj_source["kind"] if traj_source else None,
+        "trajectory_ground_truth": bool(traj_source and traj_source["ground_truth"]),
+        "source": {"path": source["path"], "sha256": source["sha256"], "format": src.format},
+        "added": added,
+    }
+
+
+def _check_scene_id(sid: str) -> None:
+    """Refuse a scene id that is not a safe file name (it names ``scenes/<id>.h5``)."""
+    if not _SAFE_ID.match(sid):
+        raise PanoScanError(f"scene id {sid!r}: use letters, digits, '.', '_' and '-' (starting with a letter or "
+                            "digit)")
+
+
+def _add_scene(out: Path, manifest: dict[str, Any], sid: str, record: dict[str, Any], prov: dict[str, Any],
+               command: str | None) -> Path:
+    """Put ``record`` in the manifest (replacing the id's old one), note the run, and save the dataset.
+
+    Returns:
+        The manifest's path.
+    """
+    manifest["scenes"].pop(sid, None)
+    manifest["scenes"][sid] = record
+    manifest["provenance"] = prov
+    manifest["runs"].append({"command": command or "", "scene_id": sid, "started": prov["created"]})
+    return _save_dataset(out, manifest)
+
+
+def _scene_attrs(sid: str, config: CaptureConfig, sensor_name: Any, cal_source: Any, source: dict[str, Any],
+                 pano: Any, st: Any, command: str | None, traj_source: Any) -> dict[str, Any]:
+    """The scene file's attributes (:func:`capture_attrs`), with the import options that shaped it."""
+    return capture_attrs(scene_id=sid, split=config.split, sensor=sensor_name,
+                         calibration_source=cal_source, source=source, pano_shape=pano,
+                         t_offset_us=int(st.t_offset_us or 0), command=command,
+                         trajectory_source=traj_source,
+                         extra={"events_resorted": st.resorted, "config": {
+                             "t_unit": config.t_unit, "format": config.format, "order": config.order,
+                             "reorder_window_us": config.reorder_window_us,
+                             "trajectory_rate_hz": config.trajectory_rate_hz,
+                             "pano_height": config.pano_height}})
+
+
 def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
                   calib: str | os.PathLike[str] | None = None, sensor: str | None = None,
                   size: tuple[int, int] | None = None, angular_velocity: str | os.PathLike[str] | None = None,
@@ -379,21 +479,9 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
     config = config or CaptureConfig()
     out = Path(out_dir)
     inputs = resolve_inputs(events, calib, angular_velocity)
-    dropped_av = None
-    if (trajectory is not None or config.poses is not None) and "angular_velocity" in inputs.found:
-        dropped_av = inputs.found["angular_velocity"]  # the folder's motion.txt yields to the source asked for
-        inputs = dataclasses.replace(inputs, angular_velocity=None,
-                                     found={k: v for k, v in inputs.found.items() if k != "angular_velocity"})
-    given = [k for k, v in (("--angular-velocity", inputs.angular_velocity), ("--trajectory", trajectory),
-                            ("--poses", config.poses)) if v is not None]
-    if len(given) > 1:
-        raise PanoScanError(f"give one trajectory source, got {' and '.join(given)}")
-    if trajectory is not None and not Path(trajectory).is_file():
-        raise PanoScanError(f"{trajectory}: no such trajectory file")
+    inputs, dropped_av = _one_trajectory_source(inputs, trajectory, config)
     sid = scene_id if scene_id is not None else default_scene_id(inputs)
-    if not _SAFE_ID.match(sid):
-        raise PanoScanError(f"scene id {sid!r}: use letters, digits, '.', '_' and '-' (starting with a letter or "
-                            "digit)")
+    _check_scene_id(sid)
     load_capture_manifest(out)  # refuse a generated dataset before reading anything
     where = str(inputs.events)
     src = open_event_file(inputs.events, format=config.format, t_unit=config.t_unit)
@@ -411,12 +499,7 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
         notes.append(f"not used: {dropped_av} (the trajectory comes from "
                      f"{'--trajectory' if trajectory is not None else '--poses ' + str(config.poses)})")
     pano = default_pano_shape(camera, config.pano_height)
-    source = {"kind": "real", "id": inputs.events.resolve().parent.name if inputs.events.stem == "events"
-              else inputs.events.name, "path": str(inputs.events.resolve()), "sha256": file_sha256(inputs.events),
-              "format": src.format, "layout": src.layout, "t_unit": src.t_unit,
-              "polarity_encoding": src.polarity_encoding, "decoder": src.decoder}
-    if inputs.calib is not None:
-        source["calibration"] = {"path": str(inputs.calib.resolve()), "sha256": calib_sha}
+    source = _source_attrs(inputs, src, calib_sha)
     st = StreamStats()
     with _locked(out):
         manifest = load_capture_manifest(out)
@@ -439,44 +522,16 @@ def capture_scene(events: str | os.PathLike[str], out_dir: str | os.PathLike[str
             kept.clear()
             if traj is not None:
                 w.write_trajectory(*traj)
-            if st.resorted:
-                notes.append(f"{st.resorted} event(s) were out of time order in the file (stable-sorted; the "
-                             f"latest arrived {st.max_lateness_us} us late)")
-            skipped = src.header.get("skipped_before_time_base")
-            if skipped:
-                notes.append(f"{skipped} event(s) before the file's first time word were skipped (no time base)")
-            attrs = capture_attrs(scene_id=sid, split=config.split, sensor=sensor_name,
-                                  calibration_source=cal_source, source=source, pano_shape=pano,
-                                  t_offset_us=int(st.t_offset_us or 0), command=command,
-                                  trajectory_source=traj_source,
-                                  extra={"events_resorted": st.resorted, "config": {
-                                      "t_unit": config.t_unit, "format": config.format, "order": config.order,
-                                      "reorder_window_us": config.reorder_window_us,
-                                      "trajectory_rate_hz": config.trajectory_rate_hz,
-                                      "pano_height": config.pano_height}})
+            _stream_notes(st, src, notes)
+            attrs = _scene_attrs(sid, config, sensor_name, cal_source, source, pano, st, command, traj_source)
             w.set_attrs(**attrs)
         prov = provenance()
         if manifest is None:
             manifest = {"schema_version": MANIFEST_SCHEMA_VERSION, "kind": MANIFEST_KIND, "name": out.resolve().name,
                         "created": prov["created"], "counts": {}, "provenance": prov, "runs": [], "scenes": {}}
-        n = st.events
-        dur = st.t_last_us
-        record = {
-            "scene_id": sid, "split": config.split, "status": "complete", "file": f"scenes/{path.name}",
-            "sha256": file_sha256(path), "bytes": path.stat().st_size, "events": n,
-            "positive_fraction": st.positive / n if n else 0.0, "duration_us": dur,
-            "event_rate_hz": n / (dur * 1e-6) if dur else 0.0, "sensor": sensor_name,
-            "size": [camera.width, camera.height], "calibration": cal_source, "pano_shape": list(pano),
-            "trajectory": traj_source["kind"] if traj_source else None,
-            "trajectory_ground_truth": bool(traj_source and traj_source["ground_truth"]),
-            "source": {"path": source["path"], "sha256": source["sha256"], "format": src.format},
-            "added": prov["created"],
-        }
-        manifest["scenes"].pop(sid, None)
-        manifest["scenes"][sid] = record
-        manifest["provenance"] = prov
-        manifest["runs"].append({"command": command or "", "scene_id": sid, "started": prov["created"]})
-        man_path = _save_dataset(out, manifest)
+        record = _scene_record(sid, config, path, st, sensor_name, camera, cal_source, pano, traj_source, source,
+                               src, prov["created"])
+        man_path = _add_scene(out, manifest, sid, record, prov, command)
     return CaptureResult(path=path, record=record, attrs=attrs, manifest_path=man_path, notes=tuple(notes))
 
 
