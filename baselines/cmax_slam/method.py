@@ -16,8 +16,10 @@ The defaults finish a quick-preset scene inside 5 minutes: quick20 scene_000003 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,8 +28,8 @@ import numpy as np
 from benchmark.api import Method, Reconstruction, Scene
 from panoscan.errors import PanoScanError
 
-__all__ = ["CMaxSLAMConfig", "CMaxSLAMSMTConfig", "CMaxSLAM", "CMaxSLAMSMT", "packet_size", "still_span_s",
-           "frontend_margin", "support_mask", "backend_height"]
+__all__ = ["CMaxSLAMConfig", "CMaxSLAMSMTConfig", "CMaxSLAM", "CMaxSLAMSMT", "estimate", "track",
+           "sample_trajectory", "packet_size", "still_span_s", "frontend_margin", "support_mask", "backend_height"]
 
 
 def packet_size(width: int, height: int, events_per_pixel: float) -> int:
@@ -214,8 +216,131 @@ class CMaxSLAMSMTConfig(CMaxSLAMConfig):
             raise PanoScanError(f"cmax-slam-smt: map_height must be 0 (the output's) or even, got {self.map_height}")
 
 
+#: ``stage(name)`` -> a context manager timing that stage (:meth:`benchmark.api.Method.stage`).
+StageFn = Callable[[str], contextlib.AbstractContextManager[None]]
+
+
+def _no_stage(name: str) -> contextlib.AbstractContextManager[None]:
+    return contextlib.nullcontext()
+
+
+def track(t_us: np.ndarray, bearings: np.ndarray, camera: Any, cfg: CMaxSLAMConfig, *,
+          stage: StageFn | None = None, deadline: float | None = None) -> dict[str, Any]:
+    """CMax-SLAM's tracking: the front-end's angular velocities, the back-end's spline, its sampled trajectory.
+
+    The one pipeline behind both plugins and :func:`estimate`; it never reads ground-truth poses.
+
+    Args:
+        t_us: [N] int64 event times (sorted).
+        bearings: [N, 3] the events' undistorted camera-frame bearings.
+        camera: the calibration (:class:`panoscan.geometry.Camera`).
+        cfg: the settings.
+        stage: times the ``front_end`` and ``back_end`` stages (None: untimed).
+        deadline: ``time.process_time()`` value after which a :class:`PanoScanError` is raised.
+
+    Returns:
+        ``backend`` (:class:`.backend.BackEndResult`), ``trajectory`` ``(t_us, q)`` (first pose the identity,
+        sampled at ``cfg.trajectory_rate_hz``), ``frontend`` (:class:`.frontend.FrontEndResult`) and ``extra``
+        (diagnostics for the result file).
+    """
+    from baselines.cmax_slam.backend import run_backend
+    from baselines.cmax_slam.frontend import run_frontend
+
+    stage = stage or _no_stage
+    h, w = camera.height, camera.width
+    n_packet = packet_size(w, h, cfg.events_per_pixel)
+    max_span = still_span_s(n_packet, len(t_us), float(t_us[-1] - t_us[0]) * 1e-6, cfg.packet_dt_s,
+                            cfg.max_span_factor)
+    margin = frontend_margin(w, h, cfg.frontend_margin)
+    with stage("front_end"):
+        fe = run_frontend(t_us, bearings, np.asarray(camera.K), (h, w), n_events=n_packet, dt_s=cfg.packet_dt_s,
+                          batch=cfg.batch, sigma=cfg.frontend_sigma, max_iter=cfg.frontend_max_iter,
+                          max_span_factor=max_span / cfg.packet_dt_s, margin=margin, deadline=deadline)
+    hb = backend_height(float(camera.K[0, 0]), cfg.backend_pano_height)
+    with stage("back_end"):
+        fp = np.ascontiguousarray(camera.bearings()[::2, ::2].reshape(-1, 3))
+        be = run_backend(t_us, bearings, fe.t_us, fe.omega, fp, (hb, 2 * hb), dt_knot=cfg.dt_knot,
+                         degree=cfg.spline_degree, window_s=cfg.window_s, stride_s=cfg.stride_s,
+                         batch=cfg.batch, sigma=cfg.backend_sigma, sample=cfg.backend_sample,
+                         max_iter=cfg.backend_max_iter, min_rate=cfg.min_event_rate,
+                         max_update_times=cfg.max_update_times, refine=cfg.refine, deadline=deadline)
+        traj = sample_trajectory(be, int(t_us[0]), int(t_us[-1]), cfg.trajectory_rate_hz)
+    extra = {"events": int(len(t_us)), "packet_events": n_packet, "still_span_s": max_span,
+             "frontend_margin": margin, "packets": int(len(fe.t_us)),
+             "still_packets": int(fe.still.sum()), "frontend_evals": int(fe.n_evals),
+             "frontend_events_warped": int(fe.events_warped), "backend_pano_height": hb,
+             "windows": be.windows, "windows_refined": be.windows_refined, "backend_evals": be.n_evals}
+    return {"frontend": fe, "backend": be, "trajectory": traj, "extra": extra}
+
+
+def _estimate_config(config: CMaxSLAMConfig | dict | None) -> CMaxSLAMConfig:
+    if config is None:
+        return CMaxSLAMConfig()
+    if isinstance(config, CMaxSLAMConfig):
+        return config
+    if isinstance(config, dict):
+        from panoscan.config import from_dict
+
+        return from_dict(CMaxSLAMConfig, config)
+    raise PanoScanError(f"cmax-slam: config must be a CMaxSLAMConfig, a dict or None, got {type(config).__name__}")
+
+
+def _check_events(ev: np.ndarray, camera: Any, cfg: CMaxSLAMConfig) -> None:
+    names = getattr(ev.dtype, "names", None) or ()
+    if not {"x", "y", "t"} <= set(names):
+        raise PanoScanError(f"cmax-slam: events need fields x, y, t (structured array), got {names or ev.dtype}")
+    n = len(ev)
+    if n > cfg.max_events:
+        raise PanoScanError(f"cmax-slam: {n} events, over the event budget max_events={cfg.max_events}")
+    if n < 2 * cfg.batch:
+        raise PanoScanError(f"cmax-slam: {n} events, too few to track (at least 2 * batch = {2 * cfg.batch})")
+    x_max, y_max = int(ev["x"].max()), int(ev["y"].max())
+    if x_max >= camera.width or y_max >= camera.height or int(ev["x"].min()) < 0 or int(ev["y"].min()) < 0:
+        raise PanoScanError(f"cmax-slam: event coordinates reach x {x_max}, y {y_max}: outside the "
+                            f"{camera.width} x {camera.height} sensor")
+    t = np.asarray(ev["t"])
+    if np.any(np.diff(t) < 0):
+        raise PanoScanError("cmax-slam: event times must be sorted (non-decreasing)")
+    if int(t[-1]) <= int(t[0]):
+        raise PanoScanError(f"cmax-slam: the events span no time (all at t = {int(t[0])} us)")
+
+
+def estimate(scene_or_events: Any, camera: Any = None, config: CMaxSLAMConfig | dict | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The CMax-SLAM trajectory ``(t_us, q)`` of a scene or of events and their camera (front-end + back-end).
+
+    The signature of :func:`baselines.es_icp.estimate` (EPBA / EMBA's ``front_end``): ``t_us`` int64 [N]
+    strictly increasing (every ``1 / trajectory_rate_hz`` from the first event to the last), ``q`` float64
+    [N, 4] (w, x, y, z) camera-to-world, ``q[0]`` the identity (the method's own world frame: compare with
+    a reference only after a gauge alignment). Ground-truth poses are never read.
+
+    Args:
+        scene_or_events: a scene (anything with ``camera`` and ``events()``: a :class:`benchmark.api.Scene`
+            or :class:`panoscan.format.Scene`) or a structured event array (fields x, y, t [us], sorted by t).
+        camera: the calibration; required with an event array, overrides the scene's when given.
+        config: a :class:`CMaxSLAMConfig`, a dict of its fields, or None (the defaults); its ``max_events``
+            and ``time_budget_s`` (CPU seconds) apply.
+
+    Raises:
+        PanoScanError: no camera for an event array, malformed, unsorted or out-of-sensor events, too few or
+            too many events, events spanning no time, a bad config, or the time budget exceeded.
+    """
+    cfg = _estimate_config(config)
+    deadline = time.process_time() + cfg.time_budget_s
+    is_scene = hasattr(scene_or_events, "events") and hasattr(scene_or_events, "camera")
+    if camera is None:
+        if not is_scene:
+            raise PanoScanError("cmax-slam: an event array needs its camera (camera=Camera(...))")
+        camera = scene_or_events.camera
+    ev = scene_or_events.events() if is_scene else np.asarray(scene_or_events)
+    _check_events(ev, camera, cfg)
+    b = np.ascontiguousarray(camera.bearings()[ev["y"], ev["x"]], dtype=np.float64)
+    out = track(np.asarray(ev["t"], dtype=np.int64), b, camera, cfg, deadline=deadline)
+    return out["trajectory"]
+
+
 class _Tracker:
-    """What both plugins share: load the events, run the front-end and the back-end, sample the trajectory."""
+    """What both plugins share: the budgets, the events' loading and :func:`track`."""
 
     def __init__(self, method: Method, cfg: CMaxSLAMConfig, scene: Scene) -> None:
         self.method, self.cfg, self.scene = method, cfg, scene
@@ -233,43 +358,16 @@ class _Tracker:
                                 f"exceeded ({where})")
 
     def run(self) -> dict[str, Any]:
-        from baselines.cmax_slam.backend import run_backend
-        from baselines.cmax_slam.frontend import run_frontend
-
-        cfg, m, scene = self.cfg, self.method, self.scene
+        m, scene = self.method, self.scene
         with m.stage("load"):
             ev = scene.events()
             cam = scene.camera
             b = np.ascontiguousarray(cam.bearings()[ev["y"], ev["x"]], dtype=np.float64)
             t_us = np.asarray(ev["t"], dtype=np.int64)
         self.check_time("load")
-        h, w = cam.height, cam.width
-        n_packet = packet_size(w, h, cfg.events_per_pixel)
-        max_span = still_span_s(n_packet, len(t_us), float(t_us[-1] - t_us[0]) * 1e-6, cfg.packet_dt_s,
-                                cfg.max_span_factor)
-        margin = frontend_margin(w, h, cfg.frontend_margin)
-        with m.stage("front_end"):
-            fe = run_frontend(t_us, b, np.asarray(cam.K), (h, w), n_events=n_packet, dt_s=cfg.packet_dt_s,
-                              batch=cfg.batch, sigma=cfg.frontend_sigma, max_iter=cfg.frontend_max_iter,
-                              max_span_factor=max_span / cfg.packet_dt_s, margin=margin,
-                              deadline=self.deadline)
-        hb = backend_height(float(cam.K[0, 0]), cfg.backend_pano_height)
-        with m.stage("back_end"):
-            fp = np.ascontiguousarray(cam.bearings()[::2, ::2].reshape(-1, 3))
-            be = run_backend(t_us, b, fe.t_us, fe.omega, fp, (hb, 2 * hb), dt_knot=cfg.dt_knot,
-                             degree=cfg.spline_degree, window_s=cfg.window_s, stride_s=cfg.stride_s,
-                             batch=cfg.batch, sigma=cfg.backend_sigma, sample=cfg.backend_sample,
-                             max_iter=cfg.backend_max_iter, min_rate=cfg.min_event_rate,
-                             max_update_times=cfg.max_update_times, refine=cfg.refine, deadline=self.deadline)
-            traj = sample_trajectory(be, int(t_us[0]), int(t_us[-1]), cfg.trajectory_rate_hz)
+        out = track(t_us, b, cam, self.cfg, stage=m.stage, deadline=self.deadline)
         self.check_time("back-end")
-        extra = {"events": int(len(t_us)), "packet_events": n_packet, "still_span_s": max_span,
-                 "frontend_margin": margin, "packets": int(len(fe.t_us)),
-                 "still_packets": int(fe.still.sum()), "frontend_evals": int(fe.n_evals),
-                 "frontend_events_warped": int(fe.events_warped), "backend_pano_height": hb,
-                 "windows": be.windows, "windows_refined": be.windows_refined, "backend_evals": be.n_evals}
-        return {"t_us": t_us, "bearings": b, "camera": cam, "ev": ev, "backend": be, "trajectory": traj,
-                "extra": extra}
+        return {"t_us": t_us, "bearings": b, "camera": cam, "ev": ev, **out}
 
 
 def sample_trajectory(be: Any, t0_us: int, t1_us: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
