@@ -1,7 +1,12 @@
 """CMax-SLAM's back-end: a rotation spline refined by maximising the contrast of the panoramic IWE.
 
 The spline's controls are initialised by integrating the front-end's angular velocities (trapezoid rule),
-each new control continuing the latest refined one by the front-end's relative rotation. A time window of
+each new control continuing the latest refined one by the front-end's relative rotation. A window
+initialises a control past those its events touch; after each solve the controls past the solved ones
+take the last solved correction, so they too continue the refined chain (before, they kept the chain they
+were started on, and each window had to pull its newest control back by the refined chain's whole
+departure from the front-end's: 1.6 deg 5 s and 3 deg 7 s into quick20 scene_000000; the few events of
+that scan's stop could not, leaving 5-7 deg errors in its last 0.5 s). A time window of
 ``window_s`` (0.2 s) slides by ``stride_s`` (0.1 s); in each window the controls the window's events
 depend on (all but the first ``degree`` controls of the whole spline, which fix the gauge) are refined by
 maximising the variance of the blurred panoramic image ``I = blur(I_L + alpha I_G)``:
@@ -18,6 +23,16 @@ mini-batch as ``d <- d + phi_b x d`` with ``phi_b = sum_c w_c(t_b) delta_c`` (:m
 objective and its analytic gradient are exact for that model (:func:`panoramic_variance`). After each
 solve the deltas are folded into the controls exactly. Only a crop of the panorama around the window's
 events is computed; the pixels outside it enter the variance as constants.
+
+Still controls: a control whose support (the times its basis weight is non-zero, ``(degree + 1) dt_knot``
+long) holds events at a rate below ``still_rate`` (the front-end's still-packet rate) is where the camera
+stands still: it starts as its predecessor (no rotation between them, whatever the front-end's packets
+there said) and has no variable of its own: it shares its predecessor's correction (``delta_c =
+delta_{c-1}``, which keeps them equal) or, when the predecessor is not refined in this window, keeps its
+value. When a scan stops, the last events are the sensor's noise, whose contrast says nothing about the
+motion; refining controls that only such events touch moved them to wherever the noise lined up with the
+global map (the stopping 64 x 48 scan of tests/baselines/test_cmax_slam_stop.py: 6.8 deg of error once
+still, 0.47 deg with this rule).
 """
 
 from __future__ import annotations
@@ -31,9 +46,10 @@ from scipy.optimize import minimize
 
 from baselines.cmax_slam import kernels, spline
 from panoscan.errors import PanoScanError
-from panoscan.geometry import quat_multiply, quat_normalize, quat_to_matrix, rotvec_to_quat
+from panoscan.geometry import quat_conjugate, quat_multiply, quat_normalize, quat_to_matrix, rotvec_to_quat
 
-__all__ = ["BackEndResult", "integrate_omega", "Crop", "panoramic_variance", "event_density", "run_backend"]
+__all__ = ["BackEndResult", "integrate_omega", "Crop", "panoramic_variance", "event_density", "moving_controls",
+           "run_backend"]
 
 
 def integrate_omega(t_us: np.ndarray, omega: np.ndarray, t_start_us: int) -> tuple[np.ndarray, np.ndarray]:
@@ -182,7 +198,7 @@ def run_backend(t_us: np.ndarray, bearings: np.ndarray, fe_t_us: np.ndarray, fe_
                 footprint: np.ndarray, shape: tuple[int, int], *, dt_knot: float = 0.05, degree: int = 1,
                 window_s: float = 0.2, stride_s: float = 0.1, batch: int = 100, sigma: float = 1.0,
                 sample: int = 1, max_iter: int = 50, min_rate: float = 10_000.0, max_update_times: int = 200,
-                refine: bool = True, deadline: float | None = None) -> BackEndResult:
+                refine: bool = True, still_rate: float = 0.0, deadline: float | None = None) -> BackEndResult:
     """Refine the rotation spline window by window (see the module docstring).
 
     Args:
@@ -203,12 +219,16 @@ def run_backend(t_us: np.ndarray, bearings: np.ndarray, fe_t_us: np.ndarray, fe_
         min_rate: windows with fewer than ``min_rate * window_s`` events are not refined (camera still).
         max_update_times: a global-map pixel stops accumulating after this many field-of-view checks.
         refine: False keeps the integrated front-end trajectory (the map is still built).
+        still_rate: a control whose support's events came slower than this (events/s) follows its
+            predecessor (see the module docstring; 0: every control is refined).
         deadline: ``time.process_time()`` value (CPU seconds of the process) after which a :class:`PanoScanError` is raised.
     """
     if stride_s <= 0 or window_s < stride_s:
         raise PanoScanError(f"cmax-slam: need 0 < stride_s <= window_s, got {stride_s}, {window_s}")
     if sample < 1:
         raise PanoScanError(f"cmax-slam: backend sample must be >= 1, got {sample}")
+    if not (math.isfinite(still_rate) and still_rate >= 0):
+        raise PanoScanError(f"cmax-slam: still_rate must be a finite number >= 0, got {still_rate!r}")
     H, W = int(shape[0]), int(shape[1])
     t_s = (np.asarray(t_us, dtype=np.int64) - int(t_us[0])) * 1e-6
     t_end = float(t_s[-1])
@@ -217,11 +237,12 @@ def run_backend(t_us: np.ndarray, bearings: np.ndarray, fe_t_us: np.ndarray, fe_
     n_ctrl = spline.n_controls(t_end, 0.0, dt_knot, degree)
     c_times = spline.control_times(n_ctrl, 0.0, dt_knot, degree)
     # front-end poses at the control times (clamped to the integrated range), as relative increments
-    from panoscan.geometry import interpolate_quats, quat_conjugate
+    from panoscan.geometry import interpolate_quats
 
     fe_c = interpolate_quats(fe_t, fe_q, (np.clip(c_times, fe_ts[0], fe_ts[-1]) * 1e6).astype(np.int64) + int(t_us[0]))
     ctrl = np.empty((n_ctrl, 4))
     ctrl[0] = fe_c[0]
+    free = moving_controls(t_s, c_times, dt_knot, degree, still_rate)
     n_init = 1
     taps = kernels.gaussian_kernel(sigma)
     margin = len(taps) // 2 + 8
@@ -243,8 +264,7 @@ def run_backend(t_us: np.ndarray, bearings: np.ndarray, fe_t_us: np.ndarray, fe_
         # controls touched by the window: initialise the new ones from the front-end's increments
         last_c = min(n_ctrl - 1, int(np.searchsorted(c_times, min(t_win_end, t_end), side="right")) + degree)
         while n_init <= last_c:
-            inc = quat_multiply(quat_conjugate(fe_c[n_init - 1]), fe_c[n_init])
-            ctrl[n_init] = quat_normalize(quat_multiply(ctrl[n_init - 1], inc))
+            ctrl[n_init] = _continue(ctrl[n_init - 1], fe_c, n_init, free[n_init])
             n_init += 1
         a, z = np.searchsorted(t_s, [t_beg, t_win_end])
         idx = np.arange(a, z, sample)
@@ -255,10 +275,10 @@ def run_backend(t_us: np.ndarray, bearings: np.ndarray, fe_t_us: np.ndarray, fe_
             bw = bearings[idx]
             t_mid, batch_of = _batch_times(tw, batch)
             if refine and (z - a) >= min_rate * window_s:
-                ctrl, ne = _refine_window(ctrl, n_init, n_fixed, tw, bw, t_mid, batch_of, H, W, dt_knot, degree,
-                                          taps, margin, IG, su, max_iter)
+                ctrl, ne = _refine_window(ctrl, n_init, n_fixed, free, tw, bw, t_mid, batch_of, H, W, dt_knot,
+                                          degree, taps, margin, IG, su, max_iter)
                 evals += ne
-                n_ref += 1
+                n_ref += int(ne > 0)
             # commit the events leaving the window to the global map (where it is not frozen)
             old = tw < commit_to
             if old.any():
@@ -270,18 +290,55 @@ def run_backend(t_us: np.ndarray, bearings: np.ndarray, fe_t_us: np.ndarray, fe_
             counts = counts + kernels.mark_footprint(footprint, R, H, W, 3)
         k += 1
     while n_init < n_ctrl:  # controls past the last window (never touched by events)
-        inc = quat_multiply(quat_conjugate(fe_c[n_init - 1]), fe_c[n_init])
-        ctrl[n_init] = quat_normalize(quat_multiply(ctrl[n_init - 1], inc))
+        ctrl[n_init] = _continue(ctrl[n_init - 1], fe_c, n_init, free[n_init])
         n_init += 1
     return BackEndResult(ctrl_q=ctrl, t0_s=float(t_us[0]) * 1e-6, dt_knot=dt_knot, degree=degree,
                          global_map=IG, windows=n_win, windows_refined=n_ref, n_evals=evals)
 
 
-def _refine_window(ctrl: np.ndarray, n_init: int, n_fixed: int, tw: np.ndarray, bw: np.ndarray,
-                   t_mid: np.ndarray, batch_of: np.ndarray, H: int, W: int, dt_knot: float, degree: int,
-                   taps: np.ndarray, margin: int, IG: np.ndarray, su: float, max_iter: int
+def _continue(prev: np.ndarray, fe_c: np.ndarray, c: int, moving: bool) -> np.ndarray:
+    """Control ``c`` initialised from control ``c - 1``: by the front-end's relative rotation, or none if still."""
+    if not moving:
+        return prev.copy()
+    inc = quat_multiply(quat_conjugate(fe_c[c - 1]), fe_c[c])
+    return quat_normalize(quat_multiply(prev, inc))
+
+
+def moving_controls(t_s: np.ndarray, c_times: np.ndarray, dt_knot: float, degree: int, still_rate: float
+                    ) -> np.ndarray:
+    """Which controls get their own variable: those whose support's event rate is ``>= still_rate``.
+
+    A control's support is ``c_time +- (degree + 1) dt_knot / 2`` clipped to the events' time range
+    ``[t_s[0], t_s[-1]]``; a support with no length there (a control past the last event) is not moving.
+
+    Args:
+        t_s: [N] sorted event times (s).
+        c_times: [M] the controls' times (:func:`.spline.control_times`).
+        dt_knot: knot spacing (s).
+        degree: spline degree.
+        still_rate: events per second; 0 makes every control moving.
+
+    Returns:
+        bool [M].
+    """
+    if still_rate <= 0:
+        return np.ones(len(c_times), dtype=bool)
+    half = 0.5 * (degree + 1) * dt_knot
+    a = np.clip(c_times - half, t_s[0], t_s[-1])
+    z = np.clip(c_times + half, t_s[0], t_s[-1])
+    n = np.searchsorted(t_s, z, side="right") - np.searchsorted(t_s, a, side="left")
+    return (z > a) & (n >= still_rate * (z - a))
+
+
+def _refine_window(ctrl: np.ndarray, n_init: int, n_fixed: int, free: np.ndarray, tw: np.ndarray,
+                   bw: np.ndarray, t_mid: np.ndarray, batch_of: np.ndarray, H: int, W: int, dt_knot: float,
+                   degree: int, taps: np.ndarray, margin: int, IG: np.ndarray, su: float, max_iter: int
                    ) -> tuple[np.ndarray, int]:
-    """Refine the controls one window's events depend on; returns (new controls, evaluations)."""
+    """Refine the controls one window's events depend on; returns (new controls, evaluations).
+
+    ``free`` [M] marks the moving controls; a still one shares its predecessor's variable (none when the
+    predecessor has none: it keeps its value). No variable at all: nothing is solved (0 evaluations).
+    """
     cq = ctrl[:n_init]
     d = _directions(cq, t_mid, batch_of, bw, 0.0, dt_knot, degree)
     j, wts = spline.correction_weights(t_mid, 0.0, dt_knot, n_init, degree)
@@ -290,13 +347,24 @@ def _refine_window(ctrl: np.ndarray, n_init: int, n_fixed: int, tw: np.ndarray, 
     hi = int(cidx.max()) + 1
     if hi <= lo:
         return ctrl, 0
-    n_var = hi - lo
+    var_of = np.full(hi - lo, -1)  # the variable of each control lo..hi-1 (-1: held)
+    n_var = 0
+    for c in range(lo, hi):
+        if free[c]:
+            var_of[c - lo] = n_var
+            n_var += 1
+        elif c > lo:
+            var_of[c - lo] = var_of[c - lo - 1]
+    if n_var == 0:
+        return ctrl, 0
     # weight matrix M [B, n_var]: phi = M delta
     M = np.zeros((len(t_mid), n_var))
     for k in range(degree + 1):
         c = cidx[:, k] - lo
         ok = c >= 0
-        np.add.at(M, (np.flatnonzero(ok), c[ok]), wts[ok, k])
+        v = var_of[c[ok]]
+        has = v >= 0
+        np.add.at(M, (np.flatnonzero(ok)[has], v[has]), wts[ok, k][has])
     crop = crop_for(d, H, W, margin)
     wrap = crop.ws == W
     IGb = kernels.blur(IG, taps, True)
@@ -319,6 +387,12 @@ def _refine_window(ctrl: np.ndarray, n_init: int, n_fixed: int, tw: np.ndarray, 
     res = minimize(f, np.zeros(3 * n_var), jac=True, method="L-BFGS-B",
                    options={"maxiter": int(max_iter), "maxfun": int(max_iter), "gtol": 1e-6, "ftol": 1e-7})
     delta = np.asarray(res.x).reshape(n_var, 3) / su
+    per_ctrl = np.where((var_of >= 0)[:, None], delta[np.maximum(var_of, 0)], 0.0)
     out = ctrl.copy()
-    out[lo:hi] = quat_normalize(quat_multiply(rotvec_to_quat(delta), ctrl[lo:hi]))
-    return out, int(res.nfev)
+    out[lo:hi] = quat_normalize(quat_multiply(rotvec_to_quat(per_ctrl), ctrl[lo:hi]))
+    # controls already initialised past the window's events continue the refined chain: the last correction
+    # carries over (their relative rotations stay the front-end's), instead of the stale chain they began on
+    if n_init > hi:
+        last = np.repeat(rotvec_to_quat(per_ctrl[-1:]), n_init - hi, axis=0)
+        out[hi:n_init] = quat_normalize(quat_multiply(last, ctrl[hi:n_init]))
+    return out, max(int(res.nfev), 1)

@@ -9,7 +9,11 @@ bilinearly (counts, not polarity) into the image of warped events (IWE), blurred
 and scored by its variance. The variance's gradient is analytic: ``dVar/dI = 2 (I - mean) / Npix``,
 pulled back through the (self-adjoint) blur and the bilinear votes (:func:`.kernels.grad_sensor`).
 Each packet is solved by L-BFGS (<= 50 iterations) warm-started from the previous packet's omega;
-a packet that spans more than ``max_span_factor * dt`` (the camera is nearly still) gets omega = 0.
+a packet that spans more than ``max_span_factor * dt`` (the camera is nearly still) gets omega = 0. The rule
+is on the packet's event rate: a packet cut short by the stream's first or last event (fewer than ``N``
+events) is still when it spans more than its share of that limit, ``(n / N) max_span_factor dt``; without
+the share, the last packets of a scan that stops (noise only, about half a packet each) were never still
+and got the noise's omega.
 """
 
 from __future__ import annotations
@@ -148,7 +152,8 @@ def run_frontend(t_us: np.ndarray, bearings: np.ndarray, K: np.ndarray, shape: t
         batch: events per mini-batch (one time offset each).
         sigma: Gaussian blur of the IWE (pixels).
         max_iter: optimiser iterations per packet.
-        max_span_factor: a packet spanning more than this many ``dt_s`` gets omega = 0.
+        max_span_factor: a packet spanning more than this many ``dt_s`` gets omega = 0 (a packet of ``n <
+            n_events`` events at the stream's ends: more than ``n / n_events`` of it).
         margin: pixels added on every side of the IWE, so events warped just outside the sensor still vote
             (without it the variance favours keeping the border events in: a bias toward small omega on
             small sensors).
@@ -171,7 +176,7 @@ def run_frontend(t_us: np.ndarray, bearings: np.ndarray, K: np.ndarray, shape: t
         if deadline is not None and time.process_time() > deadline:
             raise PanoScanError(f"cmax-slam: time budget exceeded in the front-end (packet {k} of {len(t_ref)})")
         a, z = int(lo[k]), int(hi[k])
-        if z - a < 2 or (t_us[z - 1] - t_us[a]) * 1e-6 > max_span_factor * dt_s:
+        if z - a < 2 or (t_us[z - 1] - t_us[a]) * 1e-6 > max_span_factor * dt_s * min(1.0, (z - a) / n_events):
             still[k] = True
             w = np.zeros(3)
             continue

@@ -11,7 +11,10 @@ Budgets: a scene with more than ``max_events`` events is refused before any work
 the neighbours; the harness's ``--timeout`` is the wall-clock limit) raises (a killed run keeps nothing).
 The defaults finish a quick-preset scene inside 5 minutes: quick20 scene_000003 (davis240, 2.7 M events,
 7.6 s, 180 deg) took 136 s wall end to end (front-end 46 s, back-end 83 s, mapping 3 s) on the shared
-2-core machine under load ~16, single-threaded.
+2-core machine under load ~16, single-threaded; since the back-end's fixes for scans that stop (issue 21,
+:mod:`.backend`), 55 s (front-end 35 s, back-end 15 s) and scene_000000 (8.4 M events, 8.2 s) 63 s
+(front-end 16 s, back-end 44 s) on the machine nearly idle, with rotation RMSEs after the gauge fit of
+0.109 and 0.047 deg (were 0.112 and 1.56).
 """
 
 from __future__ import annotations
@@ -92,7 +95,8 @@ class CMaxSLAMConfig:
         frontend_sigma: Gaussian blur of the sensor IWE (pixels).
         frontend_max_iter: optimiser iterations (and evaluations) per packet.
         max_span_factor: a packet spanning more than this many times ``max(packet_dt_s, N / mean rate)``
-            gets omega = 0 (:func:`still_span_s`).
+            gets omega = 0 (:func:`still_span_s`); the back-end's controls whose events come at less than
+            that packet's rate follow their predecessor (:func:`.backend.moving_controls`).
         frontend_margin: pixels around the front-end's IWE (-1: :func:`frontend_margin`'s rule).
         spline_degree: 1 (linear) or 3 (cubic) rotation spline.
         dt_knot: knot spacing (s).
@@ -263,9 +267,11 @@ def track(t_us: np.ndarray, bearings: np.ndarray, camera: Any, cfg: CMaxSLAMConf
                          degree=cfg.spline_degree, window_s=cfg.window_s, stride_s=cfg.stride_s,
                          batch=cfg.batch, sigma=cfg.backend_sigma, sample=cfg.backend_sample,
                          max_iter=cfg.backend_max_iter, min_rate=cfg.min_event_rate,
-                         max_update_times=cfg.max_update_times, refine=cfg.refine, deadline=deadline)
+                         max_update_times=cfg.max_update_times, refine=cfg.refine,
+                         still_rate=n_packet / max_span, deadline=deadline)
         traj = sample_trajectory(be, int(t_us[0]), int(t_us[-1]), cfg.trajectory_rate_hz)
     extra = {"events": int(len(t_us)), "packet_events": n_packet, "still_span_s": max_span,
+             "still_rate": n_packet / max_span,
              "frontend_margin": margin, "packets": int(len(fe.t_us)),
              "still_packets": int(fe.still.sum()), "frontend_evals": int(fe.n_evals),
              "frontend_events_warped": int(fe.events_warped), "backend_pano_height": hb,
@@ -425,7 +431,7 @@ class CMaxSLAM(Method):
     requires = ()
     uses_gt_poses = False
     Config = CMaxSLAMConfig
-    version = "2"
+    version = "3"
 
     def reconstruct(self, scene: Scene) -> Reconstruction:
         """Track the rotation and draw the events on the panorama with it."""
@@ -459,7 +465,7 @@ class CMaxSLAMSMT(Method):
     requires = ()
     uses_gt_poses = False
     Config = CMaxSLAMSMTConfig
-    version = "2"
+    version = "3"
 
     def reconstruct(self, scene: Scene) -> Reconstruction:
         """Track the rotation, then map the panorama's log-intensity gradient and integrate it."""
