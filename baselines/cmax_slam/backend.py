@@ -46,7 +46,14 @@ from scipy.optimize import minimize
 
 from baselines.cmax_slam import kernels, spline
 from panoscan.errors import PanoScanError
-from panoscan.geometry import quat_conjugate, quat_multiply, quat_normalize, quat_to_matrix, rotvec_to_quat
+from panoscan.geometry import (
+    interpolate_quats,
+    quat_conjugate,
+    quat_multiply,
+    quat_normalize,
+    quat_to_matrix,
+    rotvec_to_quat,
+)
 
 __all__ = ["BackEndResult", "integrate_omega", "Crop", "panoramic_variance", "event_density", "moving_controls",
            "run_backend"]
@@ -237,8 +244,6 @@ def run_backend(t_us: np.ndarray, bearings: np.ndarray, fe_t_us: np.ndarray, fe_
     n_ctrl = spline.n_controls(t_end, 0.0, dt_knot, degree)
     c_times = spline.control_times(n_ctrl, 0.0, dt_knot, degree)
     # front-end poses at the control times (clamped to the integrated range), as relative increments
-    from panoscan.geometry import interpolate_quats
-
     fe_c = interpolate_quats(fe_t, fe_q, (np.clip(c_times, fe_ts[0], fe_ts[-1]) * 1e6).astype(np.int64) + int(t_us[0]))
     ctrl = np.empty((n_ctrl, 4))
     ctrl[0] = fe_c[0]
