@@ -4,6 +4,8 @@ Where things live (baselines import these; nothing in ``benchmark`` imports a ba
 
 - :mod:`benchmark.training.loop`: :class:`Trainer`, :class:`TrainOptions`, :func:`run_training` (the loop
   behind ``panoscan train``), :func:`epoch_batches`.
+- :mod:`benchmark.training._epochs`: the epoch machinery :func:`run_training` runs (setup, epochs,
+  checkpoints, write-out; private).
 - :mod:`benchmark.training.checkpoints`: :func:`save_checkpoint` / :func:`load_checkpoint` (safetensors +
   JSON sidecar, never unpickled), :func:`file_sha256`, :func:`short_sha`.
 - :mod:`benchmark.training.cache`: :class:`SceneCache` (per-scene derived arrays keyed by the scene's sha256
