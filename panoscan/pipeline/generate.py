@@ -47,7 +47,13 @@ from panoscan.pipeline.generate_config import (
     scene_split,
     simulator_config,
 )
-from panoscan.pipeline.generate_estimate import DiskEstimate, check_disk, disk_estimate, format_bytes
+from panoscan.pipeline.generate_estimate import (
+    DiskEstimate,
+    check_disk,
+    disk_estimate,
+    format_bytes,
+    iter_expected_frames,
+)
 from panoscan.pipeline.generate_scene import (
     CONTENT_VERSION,
     VISIBLE_MARGIN,
@@ -56,7 +62,6 @@ from panoscan.pipeline.generate_scene import (
     config_hash,
     effective_defaults,
     frame_stride,
-    iter_expected_frames,
     make_scene,
     preflight,
     scene_record,

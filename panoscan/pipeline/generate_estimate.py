@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +31,7 @@ from renderers.sampling import plan_render_times
 
 __all__ = ["EVENTS_PER_PIXEL_FRAME", "BYTES_PER_EVENT", "DiskEstimate", "disk_estimate", "free_bytes",
            "check_disk", "format_bytes", "SAMPLE_SCANS", "SAMPLE_SCANS_DRY_RUN", "sample_indices",
-           "scan_statistics", "Calibration", "calibrate", "dry_run_estimate", "busy_note"]
+           "iter_expected_frames", "scan_statistics", "Calibration", "calibrate", "dry_run_estimate", "busy_note"]
 
 #: Events a sensor pixel makes per rendered frame (``max_px`` 1), for the analytic size: measured 0.09 on the
 #: paper preset's scene 0 (130 M events, 4674 frames, 640 x 480) and 0.14 on a quick scene (6.4 M, 1047
@@ -63,15 +63,25 @@ def sample_indices(pending: list[int], n: int) -> list[int]:
     return sorted({pending[i] for i in np.linspace(0, m - 1, num=min(m, n)).astype(int).tolist()})
 
 
-def scan_statistics(cfg: GenerateConfig, indices: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """(planned frames, scan seconds) of the scenes ``indices``: their scans are drawn, nothing is rendered."""
+def _planned_scans(cfg: GenerateConfig, indices: list[int]) -> Iterator[tuple[int, float]]:
+    """(planned frames, scan seconds) of each scene of ``indices``: its scan is drawn, nothing is rendered."""
     camera = resolve_sensor(cfg.sensor)
-    frames, seconds = [], []
     for index in indices:
         traj = draw_scan(cfg, scene_seeds(cfg.seed, index)["scan"])
-        frames.append(len(plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)))
-        seconds.append((int(traj.t_us[-1]) - int(traj.t_us[0])) * 1e-6)
-    return np.asarray(frames, dtype=float), np.asarray(seconds, dtype=float)
+        times = plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)
+        yield len(times), traj.duration_us * 1e-6
+
+
+def iter_expected_frames(cfg: GenerateConfig, indices: list[int]) -> Iterator[int]:
+    """The planned frame count of each scene (drawing its scan only; nothing is rendered)."""
+    for frames, _ in _planned_scans(cfg, indices):
+        yield frames
+
+
+def scan_statistics(cfg: GenerateConfig, indices: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(planned frames, scan seconds) of the scenes ``indices``: their scans are drawn, nothing is rendered."""
+    stats = list(_planned_scans(cfg, indices))
+    return (np.asarray([f for f, _ in stats], dtype=float), np.asarray([s for _, s in stats], dtype=float))
 
 
 @dataclass(frozen=True)
@@ -204,8 +214,6 @@ def calibrate(cfg: GenerateConfig, tmp: str | os.PathLike[str], *, threads: int,
     its own); ``kernels`` a context manager that counts Dr.Jit kernel builds around the warm-up.
     """
     import contextlib
-
-    from panoscan.pipeline.generate_scene import iter_expected_frames
 
     load0 = _load()
     full = next(iter_expected_frames(cfg, [0]))

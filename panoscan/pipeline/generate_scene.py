@@ -13,7 +13,7 @@ import json
 import os
 import time
 import traceback
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +43,7 @@ from simulator import EventSimulator, SimulatorConfig
 from simulator.config import RandomizationRanges
 
 __all__ = ["CONTENT_VERSION", "effective_defaults", "config_hash", "preflight", "VISIBLE_MARGIN", "make_scene",
-           "frame_stride", "scene_record", "iter_expected_frames", "cpu_seconds"]
+           "frame_stride", "scene_record", "cpu_seconds"]
 
 
 #: Bumped when scene content changes in a way that no configuration field shows (a new algorithm);
@@ -317,7 +317,7 @@ def scene_record(index: int, split: str, path: Path, sha: str, *, n_events: int,
     its content without creation time, the same for an identical regenerated scene: results are keyed by it.
     """
     from panoscan.format import content_digest
-    duration_us = int(traj.t_us[-1] - traj.t_us[0])
+    duration_us = traj.duration_us
     return {
         "scene_id": scene_id(index), "index": int(index), "split": split, "status": "complete",
         "file": f"scenes/{path.name}", "sha256": sha, "content_sha256": content_digest(path),
@@ -346,11 +346,3 @@ def _task(payload: tuple[dict[str, Any], int, str]) -> dict[str, Any]:
             "status": "failed", "error": f"{type(exc).__name__}: {exc}",
             "traceback": traceback.format_exc(limit=8)[-4000:], "seconds": time.perf_counter() - t0,
         }
-
-
-def iter_expected_frames(cfg: GenerateConfig, indices: list[int]) -> Iterator[int]:
-    """The planned frame count of each scene (drawing its scan only; nothing is rendered)."""
-    camera = resolve_sensor(cfg.sensor)
-    for index in indices:
-        traj = draw_scan(cfg, scene_seeds(cfg.seed, index)["scan"])
-        yield int(len(plan_render_times(traj, camera, max_px=cfg.max_px, min_rate_hz=cfg.min_rate_hz)))
