@@ -255,6 +255,7 @@ def track(t_us: np.ndarray, bearings: np.ndarray, camera: Any, cfg: CMaxSLAMConf
     n_packet = packet_size(w, h, cfg.events_per_pixel)
     max_span = still_span_s(n_packet, len(t_us), float(t_us[-1] - t_us[0]) * 1e-6, cfg.packet_dt_s,
                             cfg.max_span_factor)
+    still_rate = n_packet / max_span
     margin = frontend_margin(w, h, cfg.frontend_margin)
     with stage("front_end"):
         fe = run_frontend(t_us, bearings, np.asarray(camera.K), (h, w), n_events=n_packet, dt_s=cfg.packet_dt_s,
@@ -268,11 +269,10 @@ def track(t_us: np.ndarray, bearings: np.ndarray, camera: Any, cfg: CMaxSLAMConf
                          batch=cfg.batch, sigma=cfg.backend_sigma, sample=cfg.backend_sample,
                          max_iter=cfg.backend_max_iter, min_rate=cfg.min_event_rate,
                          max_update_times=cfg.max_update_times, refine=cfg.refine,
-                         still_rate=n_packet / max_span, deadline=deadline)
+                         still_rate=still_rate, deadline=deadline)
         traj = sample_trajectory(be, int(t_us[0]), int(t_us[-1]), cfg.trajectory_rate_hz)
     extra = {"events": int(len(t_us)), "packet_events": n_packet, "still_span_s": max_span,
-             "still_rate": n_packet / max_span,
-             "frontend_margin": margin, "packets": int(len(fe.t_us)),
+             "still_rate": still_rate, "frontend_margin": margin, "packets": int(len(fe.t_us)),
              "still_packets": int(fe.still.sum()), "frontend_evals": int(fe.n_evals),
              "frontend_events_warped": int(fe.events_warped), "backend_pano_height": hb,
              "windows": be.windows, "windows_refined": be.windows_refined, "backend_evals": be.n_evals}
@@ -340,9 +340,14 @@ def estimate(scene_or_events: Any, camera: Any = None, config: CMaxSLAMConfig | 
         camera = scene_or_events.camera
     ev = scene_or_events.events() if is_scene else np.asarray(scene_or_events)
     _check_events(ev, camera, cfg)
+    t_us, b = _event_inputs(ev, camera)
+    return track(t_us, b, camera, cfg, deadline=deadline)["trajectory"]
+
+
+def _event_inputs(ev: np.ndarray, camera: Any) -> tuple[np.ndarray, np.ndarray]:
+    """What :func:`track` takes of an event array: int64 times [N] and undistorted bearings [N, 3]."""
     b = np.ascontiguousarray(camera.bearings()[ev["y"], ev["x"]], dtype=np.float64)
-    out = track(np.asarray(ev["t"], dtype=np.int64), b, camera, cfg, deadline=deadline)
-    return out["trajectory"]
+    return np.asarray(ev["t"], dtype=np.int64), b
 
 
 class _Tracker:
@@ -368,8 +373,7 @@ class _Tracker:
         with m.stage("load"):
             ev = scene.events()
             cam = scene.camera
-            b = np.ascontiguousarray(cam.bearings()[ev["y"], ev["x"]], dtype=np.float64)
-            t_us = np.asarray(ev["t"], dtype=np.int64)
+            t_us, b = _event_inputs(ev, cam)
         self.check_time("load")
         out = track(t_us, b, cam, self.cfg, stage=m.stage, deadline=self.deadline)
         self.check_time("back-end")
@@ -412,15 +416,19 @@ def support_mask(converged: np.ndarray, camera: Any, q: np.ndarray, radius: int)
     """Converged pixels dilated by ``radius`` (disc, wrapping in longitude), kept inside the scan's coverage."""
     from scipy.ndimage import binary_dilation
 
-    from panoscan.geometry import coverage_mask, quat_to_matrix
-
     H, W = converged.shape
     yy, xx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
     disc = xx ** 2 + yy ** 2 <= radius ** 2
     padded = np.concatenate([converged[:, -radius:], converged, converged[:, :radius]], axis=1)
     grown = binary_dilation(padded, structure=disc)[:, radius:radius + W]
-    cov = coverage_mask(camera, quat_to_matrix(q[:: max(1, len(q) // 2000)]), H, W).astype(bool)
-    return grown & cov
+    return grown & _coverage(camera, q, H, W)
+
+
+def _coverage(camera: Any, q: np.ndarray, H: int, W: int) -> np.ndarray:
+    """The panorama pixels (bool H x W) the trajectory ``q`` (at most ~2000 of its poses) lets the camera see."""
+    from panoscan.geometry import coverage_mask, quat_to_matrix
+
+    return coverage_mask(camera, quat_to_matrix(q[:: max(1, len(q) // 2000)]), H, W).astype(bool)
 
 
 class CMaxSLAM(Method):
@@ -437,7 +445,6 @@ class CMaxSLAM(Method):
         """Track the rotation and draw the events on the panorama with it."""
         from baselines.cmax_slam import kernels
         from benchmark.images import normalise_event_map
-        from panoscan.geometry import coverage_mask, quat_to_matrix
 
         cfg = self.config
         tr = _Tracker(self, cfg, scene)
@@ -453,7 +460,7 @@ class CMaxSLAM(Method):
                 d = np.einsum("nij,nj->ni", R[batch_of[sl]], out["bearings"][sl])
                 emap += kernels.pano_vote_full(d, H, W)
             luma = normalise_event_map(emap.astype(np.float32), cfg.iwe_percentile)
-            mask = coverage_mask(out["camera"], quat_to_matrix(q[:: max(1, len(q) // 2000)]), H, W).astype(bool)
+            mask = _coverage(out["camera"], q, H, W)
         return Reconstruction(luma=luma, mask=mask, trajectory=(t_us, q), extra=out["extra"])
 
 

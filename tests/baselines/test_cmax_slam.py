@@ -226,7 +226,7 @@ def test_still_rule_is_relative_to_the_event_rate():
         CMaxSLAMConfig(frontend_margin=-2)
 
 
-def testsupport_mask_grows_converged_pixels_inside_the_coverage():
+def test_support_mask_grows_converged_pixels_inside_the_coverage():
     from panoscan.geometry import Camera
 
     cam = Camera.pinhole(64, 48, 60.0)
