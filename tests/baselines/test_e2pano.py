@@ -201,22 +201,30 @@ def test_enhancement_module_param_count_and_identity_at_alpha_zero():
         assert r.abs().max() <= 1
 
 
-def test_a_training_step_lowers_the_loss_on_a_tiny_batch():
+def _train_steps(cfg, net, steps=8, clip=False):
+    """``steps`` optimizer steps of the e2pano trainer on one tiny batch: (losses, the last loss parts)."""
     from baselines.e2pano.training import E2PanoTrainer
 
-    torch.set_num_threads(1)
-    cfg, net = _tiny_model()
     tr = E2PanoTrainer()
     opt = tr.optimizer(net, cfg)
     batch = _batch(cfg)
     losses = []
-    for _ in range(8):
+    for _ in range(steps):
         loss, parts = tr.loss(net, batch, cfg)
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+        if clip:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
         opt.step()
         losses.append(float(loss))
+    return losses, parts
+
+
+def test_a_training_step_lowers_the_loss_on_a_tiny_batch():
+
+    torch.set_num_threads(1)
+    cfg, net = _tiny_model()
+    losses, parts = _train_steps(cfg, net, clip=True)
     assert set(parts) >= {"l1", "edge", "freq", "alpha"}
     assert losses[-1] < losses[0]
     # the frozen encoder did not move, the enhancement's alpha did
@@ -227,7 +235,6 @@ def test_a_training_step_lowers_the_loss_on_a_tiny_batch():
 def test_unet_head_wraps_longitude_and_the_unet_model_trains():
     """The U-Net head is equivariant to yaw shifts by whole bottleneck cells (circular longitude padding)."""
     from baselines.e2pano.model import ModelConfig, UNetHead
-    from baselines.e2pano.training import E2PanoTrainer
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -246,16 +253,7 @@ def test_unet_head_wraps_longitude_and_the_unet_model_trains():
     with pytest.raises(PanoScanError, match="unet_levels"):
         ModelConfig(map_height=32, patch=8, unet_levels=6)
     cfg, net = _tiny_model(unet_levels=2, unet_channels=4)
-    tr = E2PanoTrainer()
-    opt = tr.optimizer(net, cfg)
-    batch = _batch(cfg)
-    losses = []
-    for _ in range(8):
-        loss, _ = tr.loss(net, batch, cfg)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss))
+    losses, _ = _train_steps(cfg, net)
     assert net.unpatch is None and losses[-1] < losses[0]
 
 
